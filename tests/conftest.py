@@ -1,0 +1,19 @@
+"""Shared pytest set-up: cm_mitsuba first (it picks libLLVM before Dr.Jit starts)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cm_mitsuba  # noqa: F401  (must precede drjit / mitsuba)
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_MESHES = Path(os.environ.get("CM_MITSUBA_SHARED_MESHES", ROOT.parent / "shared" / "meshes"))
+
+
+@pytest.fixture
+def shared_meshes() -> Path:
+    """The folder of real evaluation meshes; the test is skipped when it is absent."""
+    if not SHARED_MESHES.is_dir():
+        pytest.skip(f"shared meshes not found at {SHARED_MESHES}")
+    return SHARED_MESHES
