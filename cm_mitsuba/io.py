@@ -1,0 +1,106 @@
+"""Files in and out: images through OpenImageIO, meshes through trimesh, JSON.
+
+Every writer is atomic (a temporary file in the same folder, then ``os.replace``),
+so an interrupted run never leaves a half-written output, and no writer ever
+touches its inputs.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".hdr")
+
+
+class InputError(ValueError):
+    """A file given to cm_mitsuba cannot be used; the message says why and what to do."""
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path next to ``path``; move it into place only on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_json(path: str | os.PathLike, data: dict) -> Path:
+    """Write ``data`` as indented JSON, atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    return Path(path)
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} as JSON")
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray, bits: int = 8) -> Path:
+    """Write a float image in [0, 1] (H,W[,C]) as PNG (8/16-bit) or EXR (float), atomically.
+
+    PNG/JPEG values are clipped and quantised; EXR keeps floats as they are.
+    """
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3 or img.shape[2] not in (1, 2, 3, 4):
+        raise InputError(f"write_image: expected an (H,W), (H,W,C≤4) image, got shape {img.shape}")
+    suffix = path.suffix.lower()
+    if suffix in (".exr", ".hdr"):
+        fmt, data = oiio.FLOAT, img
+    elif bits == 16:
+        fmt, data = oiio.UINT16, np.round(np.clip(img, 0, 1) * 65535).astype(np.uint16)
+    else:
+        fmt, data = oiio.UINT8, np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)
+    spec = oiio.ImageSpec(img.shape[1], img.shape[0], img.shape[2], fmt)
+    with atomic_path(path) as tmp:
+        out = oiio.ImageOutput.create(str(path))
+        if out is None or not out.open(str(tmp), spec):
+            raise OSError(f"cannot write image {path}: {oiio.geterror()}")
+        ok = out.write_image(np.ascontiguousarray(data))
+        out.close()
+        if not ok:
+            raise OSError(f"cannot write image {path}: {oiio.geterror()}")
+    return path
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image as float32 (H,W,C) in [0, 1] for integer formats (floats as stored)."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"image not found: {path}")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(f"cannot read image {path}: {oiio.geterror()} (use PNG, JPEG, EXR or TIFF)")
+    try:
+        data = inp.read_image(oiio.FLOAT)
+    finally:
+        inp.close()
+    if data is None:
+        raise InputError(f"cannot decode image {path}: {oiio.geterror()}")
+    data = np.asarray(data, np.float32)
+    return data[..., None] if data.ndim == 2 else data

@@ -1,0 +1,40 @@
+"""Image and JSON files: round trips, atomic writes, clear errors."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cm_mitsuba.io import InputError, read_image, write_image, write_json
+
+
+@pytest.mark.parametrize("suffix, bits, tol", [(".png", 8, 1 / 255), (".png", 16, 1 / 65535), (".exr", 32, 1e-7)])
+def test_image_round_trip(tmp_path, suffix, bits, tol):
+    img = np.random.default_rng(0).random((7, 9, 3)).astype(np.float32)
+    path = write_image(tmp_path / f"a{suffix}", img, bits=bits)
+    back = read_image(path)
+    assert back.shape == img.shape
+    assert np.abs(back - img).max() <= tol
+
+
+def test_write_leaves_no_temporary_files(tmp_path):
+    write_image(tmp_path / "a.png", np.zeros((2, 2)))
+    write_json(tmp_path / "r.json", {"x": np.float32(1.5), "y": np.arange(2)})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "r.json"]
+
+
+def test_failed_write_keeps_previous_file(tmp_path):
+    target = tmp_path / "r.json"
+    write_json(target, {"ok": 1})
+    with pytest.raises(TypeError):
+        write_json(target, {"bad": object()})
+    assert target.read_text().strip().startswith("{") and '"ok": 1' in target.read_text()
+    assert len(list(tmp_path.iterdir())) == 1
+
+
+def test_read_errors_are_clear(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        read_image(tmp_path / "missing.png")
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    with pytest.raises(InputError, match="cannot"):
+        read_image(bad)
