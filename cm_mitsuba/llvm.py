@@ -114,7 +114,8 @@ def preload_runtime(path: Path) -> None:
 
     The wheel ships ``libc++.so.1.0`` without the ``libc++.so.1`` link its
     soname needs, so the dynamic loader cannot find it on its own. Loading it
-    globally first satisfies libLLVM's dependency by soname.
+    first satisfies libLLVM's dependency by soname. RTLD_LOCAL keeps libc++abi's
+    ``__cxa_*`` symbols from interposing on the libstdc++ that Mitsuba uses.
     """
     runtime = path.parent / "x86_64-unknown-linux-gnu"
     if not runtime.is_dir():
@@ -122,7 +123,7 @@ def preload_runtime(path: Path) -> None:
     for stem in ("libunwind.so.1", "libc++abi.so.1", "libc++.so.1"):
         hits = sorted(runtime.glob(stem + "*")) if runtime.is_dir() else []
         if hits:
-            ctypes.CDLL(str(hits[0]), mode=ctypes.RTLD_GLOBAL)
+            ctypes.CDLL(str(hits[0]), mode=ctypes.RTLD_LOCAL)
 
 
 def loaded_version() -> tuple[int, ...] | None:

@@ -1,0 +1,281 @@
+"""Seam metrics of a fused mesh: sharpness, fidelity, the step at the band edge, frozen vertices, validity.
+
+All functions take plain numpy arrays and return numpy arrays or dicts of plain
+Python numbers (JSON-ready; NaN where a quantity has no samples). Pure numpy + igl.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import igl
+import numpy as np
+
+from .boolean import _edge_report, self_intersecting_face_pairs, signed_volume
+
+__all__ = ["EdgeAngles", "dihedral_angles", "sample_surface", "chamfer_distance",
+           "boundary_step", "identical_vertex_mask", "mesh_validity", "seam_metrics"]
+
+
+def _arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"expected vertices (V,3) and faces (F,3), got {v.shape} and {f.shape}")
+    return v, f
+
+
+def _face_normals(v: np.ndarray, f: np.ndarray, unit: bool = True) -> np.ndarray:
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    if unit:
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return n
+
+
+def _diagonal(v: np.ndarray) -> float:
+    return float(np.linalg.norm(v.max(0) - v.min(0)))
+
+
+def _unique_edges(f: np.ndarray) -> np.ndarray:
+    return np.unique(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+
+
+# ----------------------------------------------------------------------------
+#  Sharpness
+# ----------------------------------------------------------------------------
+
+class EdgeAngles(NamedTuple):
+    """Interior edges (E,2) (sorted vertex pairs) and their dihedral angles (E,) in degrees."""
+    edges: np.ndarray
+    degrees: np.ndarray
+
+    def __repr__(self) -> str:
+        return f"EdgeAngles(edges={len(self.edges)}, max={self.degrees.max(initial=0):.3g} deg)"
+
+
+def dihedral_angles(vertices: np.ndarray, faces: np.ndarray) -> EdgeAngles:
+    """Angle between the normals of the two faces at each interior edge: 0 deg = flat.
+
+    Only edges shared by exactly two faces count (boundary and non-manifold edges are
+    left out). A zero-area face has no normal and reads as flat against its neighbours.
+    """
+    v, f = _arrays(vertices, faces)
+    keys = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    owner = np.repeat(np.arange(len(f)), 3)
+    edges, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(inverse, kind="stable")
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    interior = np.flatnonzero(counts == 2)
+    fa, fb = owner[order[first[interior]]], owner[order[first[interior] + 1]]
+    n = _face_normals(v, f)
+    cos = np.einsum("ij,ij->i", n[fa], n[fb])
+    sin = np.linalg.norm(np.cross(n[fa], n[fb]), axis=1)
+    return EdgeAngles(edges[interior], np.degrees(np.arctan2(sin, cos)))
+
+
+# ----------------------------------------------------------------------------
+#  Fidelity
+# ----------------------------------------------------------------------------
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """(count,3) points drawn uniformly by area on a triangle mesh (reproducible by ``seed``)."""
+    v, f = _arrays(vertices, faces)
+    area = np.linalg.norm(_face_normals(v, f, unit=False), axis=1)
+    if len(f) == 0 or area.sum() <= 0:
+        raise ValueError("cannot sample a mesh with no faces or zero area")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(f), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return np.einsum("ij,ijk->ik", bary, v[f[face]])
+
+
+def _distance_to_surface(points: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    return np.sqrt(igl.point_mesh_squared_distance(points, v, f)[0])
+
+
+def chamfer_distance(vertices_a, faces_a, vertices_b, faces_b, samples: int = 10_000,
+                     seed: int = 0) -> tuple[float, float, float]:
+    """Symmetric surface Chamfer distance: ``(mean, a_to_b, b_to_a)``.
+
+    ``samples`` points are drawn by area on each surface; ``a_to_b`` is the mean
+    (unsquared) distance from A's samples to the surface of B (point-to-triangle, not
+    point-to-point, so identical surfaces give exactly 0), and ``mean`` the average of
+    both directions.
+    """
+    va, fa = _arrays(vertices_a, faces_a)
+    vb, fb = _arrays(vertices_b, faces_b)
+    ab = float(_distance_to_surface(sample_surface(va, fa, samples, seed), vb, fb).mean())
+    ba = float(_distance_to_surface(sample_surface(vb, fb, samples, seed + 1), va, fa).mean())
+    return 0.5 * (ab + ba), ab, ba
+
+
+# ----------------------------------------------------------------------------
+#  The step where the band meets the frozen surface
+# ----------------------------------------------------------------------------
+
+def boundary_step(vertices: np.ndarray, faces: np.ndarray, band_vertex_mask: np.ndarray) -> np.ndarray:
+    """Normal offset across each edge that leaves the band: (E_b,) distances.
+
+    For every edge (u, w) with u in the band and w outside it, the step is
+    ``|(p_u - p_w) . n|`` with ``n`` the normalised sum of the unit normal at u over
+    u's faces inside the band and the unit normal at w over w's faces outside it
+    (each falls back to all of the vertex's faces when it has none of that kind).
+    The two one-sided normals ignore the faces bridging a step, and their sum cancels
+    the curvature term (on a sphere a chord is orthogonal to the sum of its end
+    normals): a smooth continuation gives ~0, a band lifted off the frozen surface
+    by d gives ~d.
+    """
+    v, f = _arrays(vertices, faces)
+    band = np.asarray(band_vertex_mask, bool)
+    if band.shape != (len(v),):
+        raise ValueError(f"band_vertex_mask must have shape ({len(v)},), got {band.shape}")
+    edges = _unique_edges(f)
+    inside = band[edges]
+    cross = inside[:, 0] != inside[:, 1]
+    u = np.where(inside[cross, 0], edges[cross, 0], edges[cross, 1])
+    w = np.where(inside[cross, 0], edges[cross, 1], edges[cross, 0])
+    area_n = _face_normals(v, f, unit=False)
+
+    def one_sided(vertex: np.ndarray, use: np.ndarray) -> np.ndarray:
+        n = np.zeros_like(v)
+        for c in range(3):
+            np.add.at(n, f[use, c], area_n[use])
+        n = n[vertex]
+        none = np.linalg.norm(n, axis=1) == 0
+        n[none] = _vertex_normals(v, f, area_n)[vertex[none]]
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    n = one_sided(u, band[f].all(axis=1)) + one_sided(w, ~band[f].any(axis=1))
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return np.abs(np.einsum("ij,ij->i", v[u] - v[w], n))
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray, area_n: np.ndarray) -> np.ndarray:
+    n = np.zeros_like(v)
+    for c in range(3):
+        np.add.at(n, f[:, c], area_n)
+    return n
+
+
+# ----------------------------------------------------------------------------
+#  Frozen vertices and validity
+# ----------------------------------------------------------------------------
+
+def identical_vertex_mask(vertices: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """(V,) whether each vertex equals some row of ``candidates`` exactly (all 64 bits of x, y, z).
+
+    -0.0 and 0.0 count as equal; nothing else is rounded.
+    """
+    def rows(a):
+        a = np.ascontiguousarray(np.asarray(a, np.float64).reshape(-1, 3) + 0.0)  # -0.0 -> 0.0
+        return a.view(np.dtype((np.void, 24))).ravel()
+    return np.isin(rows(vertices), rows(candidates))
+
+
+def mesh_validity(vertices: np.ndarray, faces: np.ndarray,
+                  check_self_intersections: bool = True) -> dict:
+    """Is the mesh a valid closed solid? A dict of counts and flags.
+
+    ``self_intersecting_pairs`` comes from
+    :func:`cm_mitsuba.boolean.self_intersecting_face_pairs` (own separating-axis test;
+    faces sharing a vertex are not tested); ``vertex_manifold`` from
+    ``igl.is_vertex_manifold``; degenerate faces repeat an index or have an area below
+    1e-12 of the squared bounding-box diagonal.
+    """
+    v, f = _arrays(vertices, faces)
+    boundary, nonmanifold, misoriented = _edge_report(f)
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
+    vm = igl.is_vertex_manifold(f)
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    area = 0.5 * np.linalg.norm(_face_normals(v, f, unit=False), axis=1)
+    degenerate = repeated | (area < 1e-12 * _diagonal(v) ** 2)
+    volume = signed_volume(v, f)
+    out = {
+        "boundary_edges": boundary, "nonmanifold_edges": nonmanifold,
+        "nonmanifold_vertices": int((~vm[used]).sum()),
+        "misoriented_edges": misoriented, "degenerate_faces": int(degenerate.sum()),
+        "volume": volume,
+    }
+    out["edge_manifold"] = nonmanifold == 0
+    out["vertex_manifold"] = out["nonmanifold_vertices"] == 0
+    out["watertight"] = boundary == 0 and nonmanifold == 0
+    out["consistently_oriented"] = misoriented == 0
+    out["positive_volume"] = volume > 0
+    if check_self_intersections:
+        out["self_intersecting_pairs"] = int(len(self_intersecting_face_pairs(v, f)))
+    return out
+
+
+def _percentile_max(x: np.ndarray) -> tuple[float, float]:
+    return (float(np.percentile(x, 95)), float(x.max())) if len(x) else (float("nan"), float("nan"))
+
+
+def seam_metrics(result_vertices: np.ndarray, result_faces: np.ndarray, band_vertex_mask: np.ndarray,
+                 reference_vertices: np.ndarray, reference_faces: np.ndarray,
+                 boolean_vertices: np.ndarray | None = None, original_vertices: np.ndarray | None = None,
+                 *, samples: int = 10_000, seed: int = 0, check_self_intersections: bool = True) -> dict:
+    """Every seam metric of a fused mesh, as one flat dict.
+
+    ================== ===============================================================
+    result_*           the fused mesh (V,3) / (F,3)
+    band_vertex_mask   (V,) bool, the vertices that were free to move (e.g. M_t^opt)
+    reference_*        the reference region mesh the band should match (e.g. the
+                       submesh of M_e^in)
+    boolean_vertices   vertices of the Boolean result M_t (optional)
+    original_vertices  vertices of the original mesh M_o (optional)
+    ================== ===============================================================
+
+    Keys (lengths in mesh units, ``*_rel`` divided by the result's bounding-box diagonal):
+
+    * ``dihedral_{band,outside}_{p95,max}``: degrees; an edge is in the band when
+      either end is (so the band's boundary ring counts as band).
+    * ``chamfer``, ``chamfer_rel``, ``chamfer_band_to_reference``,
+      ``chamfer_reference_to_band``: :func:`chamfer_distance` between the band's faces
+      (all three vertices in the band) and the reference.
+    * ``step_{max,mean}`` (+ ``_rel``): :func:`boundary_step` over the band's boundary.
+    * ``frozen_vertices``: vertices outside the band; ``frozen_identical_to_{boolean,
+      original}`` and ``..._fraction``: how many of them equal a vertex of M_t / M_o
+      bit for bit (:func:`identical_vertex_mask`; matched by value, so reindexing is fine).
+    * everything :func:`mesh_validity` returns.
+    """
+    v, f = _arrays(result_vertices, result_faces)
+    band = np.asarray(band_vertex_mask, bool)
+    if band.shape != (len(v),):
+        raise ValueError(f"band_vertex_mask must have shape ({len(v)},), got {band.shape}")
+    if not band.any():
+        raise ValueError("band_vertex_mask selects no vertex: pass the optimisation region's mask")
+    diag = _diagonal(v)
+    out: dict = {"diagonal": diag, "band_vertices": int(band.sum())}
+
+    angles = dihedral_angles(v, f)
+    in_band = band[angles.edges].any(axis=1)
+    for name, sel in (("band", in_band), ("outside", ~in_band)):
+        out[f"dihedral_{name}_p95"], out[f"dihedral_{name}_max"] = _percentile_max(angles.degrees[sel])
+
+    band_faces = band[f].all(axis=1)
+    if band_faces.any():
+        mean, ab, ba = chamfer_distance(v, f[band_faces], reference_vertices, reference_faces,
+                                        samples, seed)
+    else:
+        mean = ab = ba = float("nan")
+    out.update(chamfer=mean, chamfer_rel=mean / diag, chamfer_band_to_reference=ab,
+               chamfer_reference_to_band=ba)
+
+    step = boundary_step(v, f, band)
+    out["step_max"], out["step_mean"] = ((float(step.max()), float(step.mean())) if len(step)
+                                         else (float("nan"), float("nan")))
+    out["step_max_rel"], out["step_mean_rel"] = out["step_max"] / diag, out["step_mean"] / diag
+
+    frozen = v[~band]
+    out["frozen_vertices"] = len(frozen)
+    for name, ref in (("boolean", boolean_vertices), ("original", original_vertices)):
+        if ref is not None:
+            same = int(identical_vertex_mask(frozen, ref).sum())
+            out[f"frozen_identical_to_{name}"] = same
+            out[f"frozen_identical_to_{name}_fraction"] = same / max(len(frozen), 1)
+
+    out.update(mesh_validity(v, f, check_self_intersections))
+    return out

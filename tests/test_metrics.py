@@ -1,0 +1,111 @@
+"""Seam metrics on shapes whose answers are known."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from cm_mitsuba.boolean import ORIGINAL, boolean_merge
+from cm_mitsuba.mesh import vertex_normals
+from cm_mitsuba.metrics import (boundary_step, chamfer_distance, dihedral_angles, identical_vertex_mask,
+                                mesh_validity, seam_metrics)
+from cm_mitsuba.region import intersection_regions, submesh
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    s = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    return np.array(s.vertices), np.array(s.faces)
+
+
+def _cap(v):
+    return v[:, 2] > 0.3
+
+
+def test_cube_dihedrals_are_90_at_edges_and_0_on_diagonals():
+    b = trimesh.creation.box()
+    a = dihedral_angles(b.vertices, b.faces)
+    assert len(a.edges) == 18
+    assert np.sum(np.isclose(a.degrees, 90.0)) == 12 and np.sum(np.isclose(a.degrees, 0.0, atol=1e-9)) == 6
+
+
+def test_sphere_dihedrals_are_small(sphere):
+    a = dihedral_angles(*sphere)
+    assert len(a.edges) == 3 * len(sphere[1]) // 2
+    assert a.degrees.max() < 4.0
+
+
+def test_chamfer(sphere):
+    v, f = sphere
+    assert chamfer_distance(v, f, v, f)[0] < 1e-12
+    mean, ab, ba = chamfer_distance(v, f, 1.01 * v, f)
+    assert mean == pytest.approx(0.01, rel=0.05) and ab == pytest.approx(ba, rel=0.05)
+
+
+def test_step_sees_an_offset_copy_but_not_a_smooth_blend(sphere):
+    v, f = sphere
+    diag = np.linalg.norm(np.ptp(v, axis=0))
+    band, n, d = _cap(v), vertex_normals(v, f), 0.01 * diag
+    lifted = v + (d * band)[:, None] * n                      # the reference copied verbatim: a step
+    t = np.clip((v[:, 2] - 0.3) / 0.5, 0, 1)
+    blended = v + (d * (3 * t ** 2 - 2 * t ** 3))[:, None] * n  # the same lift, faded out at the edge
+    assert boundary_step(lifted, f, band).max() / diag == pytest.approx(0.01, rel=0.1)
+    assert boundary_step(blended, f, band).max() / diag < 0.001
+    assert boundary_step(v, f, band).max() / diag < 0.0005
+
+
+def test_identical_vertex_mask_is_bit_exact_and_order_free(sphere):
+    v = sphere[0]
+    moved = v.copy()
+    moved[7, 0] = np.nextafter(moved[7, 0], np.inf)           # one ulp
+    perm = np.random.default_rng(0).permutation(len(v))
+    mask = identical_vertex_mask(moved[perm], v)
+    assert mask.sum() == len(v) - 1 and not mask[np.flatnonzero(perm == 7)[0]]
+    assert identical_vertex_mask(np.array([[-0.0, 0.0, 1.0]]), np.array([[0.0, -0.0, 1.0]])).all()
+
+
+def test_validity_flags(sphere):
+    v, f = sphere
+    ok = mesh_validity(v, f)
+    assert ok["watertight"] and ok["edge_manifold"] and ok["vertex_manifold"] and ok["positive_volume"]
+    assert ok["self_intersecting_pairs"] == 0 and ok["degenerate_faces"] == 0 and ok["consistently_oriented"]
+    assert mesh_validity(v, f[1:])["boundary_edges"] == 3
+    assert not mesh_validity(v, f[:, ::-1])["positive_volume"]
+    two = mesh_validity(np.vstack([v, v + [1.0, 0, 0]]), np.vstack([f, f + len(v)]))
+    assert two["self_intersecting_pairs"] > 0
+    assert mesh_validity(v, np.vstack([f, [[0, 0, 1]]]))["degenerate_faces"] == 1
+
+
+def test_seam_metrics_on_offset_copy(sphere):
+    v, f = sphere
+    diag = np.linalg.norm(np.ptp(v, axis=0))
+    band = _cap(v)
+    lifted = v + (0.01 * diag * band)[:, None] * vertex_normals(v, f)
+    ref = submesh(lifted, f, band[f].all(axis=1))
+    m = seam_metrics(lifted, f, band, ref.vertices, ref.faces, boolean_vertices=v, original_vertices=v,
+                     samples=2000)
+    json.dumps(m)                                              # plain numbers only
+    assert m["chamfer"] < 1e-12 and m["step_max_rel"] == pytest.approx(0.01, rel=0.1)
+    assert m["frozen_vertices"] == (~band).sum() == m["frozen_identical_to_boolean"]
+    assert m["frozen_identical_to_original_fraction"] == 1.0
+    assert m["dihedral_band_max"] > 20 > m["dihedral_outside_p95"]  # the step's steep ring is in the band
+    assert m["watertight"] and m["self_intersecting_pairs"] == 0
+
+
+def test_seam_metrics_on_a_boolean_result():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    cylinder = trimesh.creation.cylinder(radius=0.3, height=3.0, sections=32)
+    r = boolean_merge(sphere, cylinder, "union")
+    regions = intersection_regions(r.vertices, r.faces, r.vertices, r.faces, r.seam_points)
+    ref = submesh(r.vertices, r.faces, regions.t_opt_faces)
+    m = seam_metrics(r.vertices, r.faces, regions.t_opt, ref.vertices, ref.faces,
+                     boolean_vertices=r.vertices, original_vertices=sphere.vertices, samples=2000)
+    frozen = ~regions.t_opt
+    assert m["frozen_identical_to_boolean"] == frozen.sum()
+    assert m["frozen_identical_to_original"] == np.sum(frozen & (r.vertex_source == ORIGINAL))
+    assert m["dihedral_band_max"] > 60                        # the sphere/cylinder crease
+    assert m["chamfer"] < 1e-12 and m["watertight"] and m["positive_volume"]
+    with pytest.raises(ValueError, match="selects no vertex"):
+        seam_metrics(r.vertices, r.faces, np.zeros(len(r.vertices), bool), ref.vertices, ref.faces)
