@@ -104,3 +104,75 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"cannot decode image {path}: {oiio.geterror()}")
     data = np.asarray(data, np.float32)
     return data[..., None] if data.ndim == 2 else data
+
+
+def load_mesh(path: str | os.PathLike):
+    """Read a triangle mesh file as a :class:`~cm_mitsuba.objects.TexturedMesh`.
+
+    OBJ (with its MTL texture), PLY, STL, OFF, GLB and glTF; multi-part scenes
+    are merged in world space. UVs keep trimesh's convention (v up); vertex
+    positions are exactly as stored (no merging, no reordering).
+    """
+    import trimesh
+
+    from .objects import TexturedMesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"mesh file not found: {path}")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"unsupported mesh format {path.suffix!r} for {path.name}: "
+                         f"use one of {', '.join(MESH_SUFFIXES)}")
+    try:
+        loaded = trimesh.load(str(path), process=False, maintain_order=True)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise InputError(f"cannot read mesh {path}: {exc}") from None
+    parts = _mesh_parts(loaded)
+    if not parts:
+        raise InputError(f"{path} holds no triangle mesh (no faces); export the object as a mesh")
+    if len(parts) > 1:
+        merged = TexturedMesh(*_merge_parts(parts))
+    else:
+        merged = _textured(parts[0])
+    if len(merged.faces) == 0:
+        raise InputError(f"{path} holds a mesh with no faces; export the object as a triangle mesh")
+    if not np.isfinite(merged.vertices).all():
+        raise InputError(f"{path} has NaN or infinite vertex coordinates; repair the mesh first")
+    return merged
+
+
+def _mesh_parts(loaded) -> list:
+    import trimesh
+
+    if isinstance(loaded, trimesh.Scene):
+        return [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces):
+        return [loaded]
+    return []
+
+
+def _merge_parts(parts) -> tuple[np.ndarray, np.ndarray]:
+    """Geometry of several parts as one mesh (their textures cannot share one UV space)."""
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    v = np.concatenate([np.asarray(p.vertices, np.float64) for p in parts])
+    f = np.concatenate([np.asarray(p.faces, np.int64) + o for p, o in zip(parts, offsets)])
+    return v, f
+
+
+def _textured(mesh):
+    from .objects import TexturedMesh
+
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    visual = mesh.visual
+    uv = getattr(visual, "uv", None)
+    texture = None
+    material = getattr(visual, "material", None)
+    image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
+    if uv is not None and image is not None:
+        texture = np.asarray(image.convert("RGB"), np.float32) / 255.0
+    colors = None
+    if getattr(visual, "kind", None) == "vertex":
+        colors = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
+    if uv is not None and len(uv) != len(v):
+        uv = None
+    return TexturedMesh(v, f, uv=uv if texture is not None else None, texture=texture, vertex_colors=colors)
