@@ -1,0 +1,80 @@
+"""The ``cm-mitsuba`` command line.
+
+Every subcommand prints one line per error (``cm-mitsuba: error: ...``) and exits
+with status 2 for bad input, 1 for a failure while running, 130 when
+interrupted; ``--debug`` shows the full traceback instead.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object on stdout")
+    p.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cm-mitsuba", description=(
+        "CraftMesh on Mitsuba 3: generative mesh editing by Poisson seamless fusion."))
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="run a full default edit on a built-in textured object, write out/",
+                       description="Run the default edit on a built-in textured object with the embedded "
+                                   "procedural backend and write renders, normal maps, a seam heat map, "
+                                   "the fused GLB and a JSON report.")
+    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out/)")
+    p.add_argument("--fast", action="store_true", help="reduced iterations and resolution (a quick look)")
+    _common(p)
+
+    p = sub.add_parser("render", help="render a mesh file (PBR shaded, albedo, normals) to PNGs",
+                       description="Render a mesh (OBJ/PLY/GLB/glTF/STL/OFF) or a built-in object with "
+                                   "Mitsuba through the package's PBR and mesh passes.")
+    p.add_argument("mesh", help="mesh file, or builtin:cube / builtin:sphere")
+    p.add_argument("--out", type=Path, default=Path("out/render"), help="output folder")
+    p.add_argument("--size", type=int, default=512, help="image size in pixels (default 512)")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
+    p.add_argument("--views", type=int, default=1, help="number of views (default 1)")
+    _common(p)
+
+    p = sub.add_parser("metrics", help="seam metrics of a fused mesh against a reference",
+                       description="Geometry seam metrics (dihedral angles in and outside the band, "
+                                   "Chamfer to the reference, boundary step, bit-identity, validity).")
+    p.add_argument("result", help="fused mesh file")
+    p.add_argument("--reference", required=True, help="reference mesh file (M_e, aligned)")
+    p.add_argument("--band", help=".npy boolean vertex mask of the band (default: every vertex)")
+    p.add_argument("--boolean", help="Boolean result mesh, for the bit-identity counts")
+    p.add_argument("--original", help="original mesh M_o, for the bit-identity counts")
+    _common(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from . import commands  # imports cm_mitsuba (LLVM set-up) only once arguments are fine
+
+        result = getattr(commands, args.command)(args)
+    except KeyboardInterrupt:
+        print("cm-mitsuba: interrupted; outputs written so far are kept", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # one line, unless --debug
+        if getattr(args, "debug", False):
+            raise
+        bad_input = isinstance(exc, (ValueError, TypeError, FileNotFoundError))
+        print(f"cm-mitsuba: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT if bad_input else EXIT_FAILED
+    if args.json:
+        print(json.dumps(result, default=str))
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

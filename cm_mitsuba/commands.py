@@ -1,0 +1,81 @@
+"""What each ``cm-mitsuba`` subcommand does; :mod:`cm_mitsuba.cli` parses and reports."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from . import cameras, objects
+from .io import InputError, load_mesh, write_image, write_json
+from .render import mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
+
+
+def _object(spec: str) -> objects.TexturedMesh:
+    if spec.startswith("builtin:"):
+        name = spec.split(":", 1)[1]
+        makers = {"cube": objects.textured_rounded_cube, "sphere": objects.sphere, "capsule": objects.capsule}
+        if name not in makers:
+            raise InputError(f"unknown built-in object {name!r}; choose one of {', '.join(makers)}")
+        return makers[name]()
+    return load_mesh(spec)
+
+
+def render_views(mesh: objects.TexturedMesh, out: Path, views: list[cameras.View], spp: int,
+                 prefix: str = "") -> list[str]:
+    """Shaded, albedo and normal PNGs of ``mesh`` for each view; returns the files written."""
+    written = []
+    mi_mesh = mitsuba_mesh(mesh)
+    for k, view in enumerate(views):
+        pbr = render_pbr(mi_mesh, view, spp=spp)
+        aov = render_mesh_pass(mesh.vertices, mesh.faces, view)
+        tag = f"{prefix}view{k}"
+        written.append(str(write_image(out / f"{tag}_shaded.png", to_srgb(pbr["rgb"]))))
+        written.append(str(write_image(out / f"{tag}_albedo.png", to_srgb(pbr["albedo"]))))
+        written.append(str(write_image(out / f"{tag}_normal.png", normal_to_rgb(aov["normal"], aov["coverage"]))))
+    return written
+
+
+def render(args: argparse.Namespace) -> dict:
+    mesh = _object(args.mesh)
+    if args.size < 8 or args.spp < 1 or args.views < 1:
+        raise InputError("render needs --size >= 8, --spp >= 1 and --views >= 1")
+    views = cameras.rig(mesh.vertices, n_views=args.views, elevations=(25.0,), resolution=args.size,
+                        azimuth_offset=30.0)
+    files = render_views(mesh, args.out, views, args.spp)
+    report = {"mesh": args.mesh, "vertices": len(mesh.vertices), "faces": len(mesh.faces), "files": files}
+    write_json(args.out / "render.json", report)
+    if not args.json:
+        print(f"wrote {len(files)} images to {args.out}")
+    return report
+
+
+def metrics(args: argparse.Namespace) -> dict:
+    from .metrics import seam_metrics
+
+    result, reference = load_mesh(args.result), load_mesh(args.reference)
+    band = np.ones(len(result.vertices), bool)
+    if args.band:
+        band = np.load(args.band).astype(bool)
+        if band.shape != (len(result.vertices),):
+            raise InputError(f"--band mask has {band.shape} entries; the result has {len(result.vertices)} vertices")
+    boolean = load_mesh(args.boolean).vertices if args.boolean else None
+    original = load_mesh(args.original).vertices if args.original else None
+    report = seam_metrics(result.vertices, result.faces, band, reference.vertices, reference.faces,
+                          boolean_vertices=boolean, original_vertices=original, seed=args.seed)
+    if not args.json:
+        for key, value in report.items():
+            print(f"{key:36s} {value}")
+    return report
+
+
+def demo(args: argparse.Namespace) -> dict:
+    mesh = objects.textured_rounded_cube()
+    size, spp = (128, 16) if args.fast else (384, 64)
+    views = cameras.rig(mesh.vertices, n_views=2, elevations=(25.0,), resolution=size, azimuth_offset=30.0)
+    files = render_views(mesh, args.out, views, spp, prefix="before_")
+    report = {"object": "builtin:cube", "files": files}
+    write_json(args.out / "report.json", report)
+    if not args.json:
+        print(f"demo: wrote {len(files)} images and report.json to {args.out}")
+    return report

@@ -1,0 +1,120 @@
+"""Stage "render": Mitsuba renders of (textured, PBR) meshes through the package's passes.
+
+Colours: textures and vertex colours are stored as display (sRGB) values in
+[0, 1]; they are linearised for Mitsuba and renders come back linear, so use
+:func:`to_srgb` before writing PNGs.
+"""
+from __future__ import annotations
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from .cameras import View
+from .mesh import to_mitsuba, vertex_normals
+from .objects import TexturedMesh
+from .plugins.mesh_aov import MeshAOVIntegrator, split_aovs
+from .plugins.pbr_aov import PBRAOVIntegrator
+
+
+def to_linear(srgb: np.ndarray) -> np.ndarray:
+    """sRGB display values to linear (IEC 61966-2-1)."""
+    c = np.clip(np.asarray(srgb, np.float32), 0, None)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def to_srgb(linear: np.ndarray) -> np.ndarray:
+    """Linear values to sRGB display values, clipped to [0, 1]."""
+    c = np.clip(np.asarray(linear, np.float32), 0, 1)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+def base_color_texture(mesh: TexturedMesh) -> dict | float:
+    """The ``base_color`` input of a principled BSDF for this mesh: bitmap, vertex colours or grey."""
+    if mesh.texture is not None and mesh.uv is not None:
+        bitmap = mi.Bitmap(np.ascontiguousarray(to_linear(mesh.texture)))
+        return {"type": "bitmap", "bitmap": bitmap, "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"}
+    if mesh.vertex_colors is not None:
+        return {"type": "mesh_attribute", "name": "vertex_color"}
+    return {"type": "rgb", "value": [0.6, 0.6, 0.6]}
+
+
+def mitsuba_mesh(mesh: TexturedMesh, roughness: float = 0.6, metallic: float = 0.0,
+                 face_attributes: dict[str, np.ndarray] | None = None) -> mi.Mesh:
+    """A Mitsuba mesh with smooth normals and a principled BSDF fed by the mesh's colours.
+
+    UVs follow the OBJ/glTF-in-trimesh convention (v up) and are flipped for
+    Mitsuba, whose bitmaps put v = 0 on the first (top) row.
+    """
+    colors = None
+    if mesh.uv is not None and mesh.texture is not None:
+        v, f, uv = mesh.per_vertex_uv()
+        uv = np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1)  # faces keep their order: face attributes stay valid
+    else:
+        v, f, uv = mesh.vertices, mesh.faces, None
+        if mesh.vertex_colors is not None:
+            colors = {"color": to_linear(mesh.vertex_colors)}
+    bsdf = mi.load_dict({"type": "principled", "base_color": base_color_texture(mesh),
+                         "roughness": float(roughness), "metallic": float(metallic)})
+    # Normals from the welded geometry so UV seams do not show as shading creases.
+    n = vertex_normals(mesh.vertices, mesh.faces)
+    if len(v) != len(mesh.vertices):
+        n = _normals_for_split(mesh, v)
+    return to_mitsuba(v, f, vertex_normals=n, uv=uv, vertex_attributes=colors,
+                      face_attributes=face_attributes, bsdf=bsdf)
+
+
+def _normals_for_split(mesh: TexturedMesh, split_vertices: np.ndarray) -> np.ndarray:
+    """Welded-mesh normals carried to the UV-split vertices (same positions)."""
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(mesh.vertices).query(split_vertices)
+    return vertex_normals(mesh.vertices, mesh.faces)[idx]
+
+
+def studio_lights(scale: float = 1.0) -> dict:
+    """A dim environment plus a key and a fill light: enough to read shape and colour."""
+    return {
+        "env": {"type": "constant", "radiance": {"type": "rgb", "value": 0.35 * scale}},
+        "key": {"type": "directional", "direction": [-0.5, -1.0, -0.7], "irradiance": {"type": "rgb", "value": 2.2 * scale}},
+        "fill": {"type": "directional", "direction": [0.8, -0.3, 0.4], "irradiance": {"type": "rgb", "value": 0.6 * scale}},
+    }
+
+
+def render_pbr(meshes: list[mi.Mesh] | mi.Mesh, view: View, spp: int = 16, max_depth: int = 2,
+               seed: int = 0, lights: dict | None = None) -> dict[str, np.ndarray]:
+    """Shaded image (linear RGB) and the albedo / roughness / metallic AOVs, as numpy arrays."""
+    meshes = meshes if isinstance(meshes, (list, tuple)) else [meshes]
+    scene = {"type": "scene", "sensor": view.to_dict(spp), **(lights or studio_lights())}
+    scene.update({f"mesh_{k}": m for k, m in enumerate(meshes)})
+    props = mi.Properties()
+    props["max_depth"] = int(max_depth)
+    integrator = PBRAOVIntegrator(props)
+    with dr.suspend_grad():
+        image = mi.render(mi.load_dict(scene), integrator=integrator, spp=spp, seed=seed)
+    out = {k: np.array(v) for k, v in split_aovs(image, integrator.aov_names()).items()}
+    out["rgb"] = np.array(image)[..., :3]
+    return out
+
+
+def render_mesh_pass(vertices: np.ndarray, faces: np.ndarray, view: View, face_mask: np.ndarray | None = None,
+                     spp: int = 4) -> dict[str, np.ndarray]:
+    """The ``cm_mesh_aov`` pass of a mesh (smooth normals) as numpy arrays: normal, mask, depth, coverage."""
+    attrs = None if face_mask is None else {"mask": np.asarray(face_mask, np.float32)}
+    mesh = to_mitsuba(vertices, faces, vertex_normals=vertex_normals(vertices, faces), face_attributes=attrs)
+    scene = mi.load_dict({"type": "scene", "mesh": mesh, "sensor": view.to_dict(spp)})
+    props = mi.Properties()
+    props["mask_attribute"] = "face_mask" if attrs else ""
+    integrator = MeshAOVIntegrator(props)
+    with dr.suspend_grad():
+        image = mi.render(scene, integrator=integrator, spp=spp)
+    return {k: np.array(v) for k, v in split_aovs(image, integrator.aov_names()).items()}
+
+
+def normal_to_rgb(normal: np.ndarray, coverage: np.ndarray | None = None) -> np.ndarray:
+    """A normal map as an image: 0.5 n + 0.5, white background where nothing was hit."""
+    img = 0.5 * np.asarray(normal, np.float32)[..., :3] + 0.5
+    if coverage is not None:
+        cov = np.asarray(coverage, np.float32).reshape(img.shape[:2] + (1,))
+        img = img * cov + (1 - cov)
+    return img
