@@ -213,15 +213,19 @@ class SDFGrid:
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, resolution: int | Sequence[int],
-                  bbox: tuple[Sequence[float], Sequence[float]] | None = None, margin: float = 0.1) -> SDFGrid:
-        """Signed distances (libigl, winding-number sign, negative inside) of a triangle mesh.
+                  bbox: tuple[Sequence[float], Sequence[float]] | None = None, margin: float = 0.1,
+                  band: float = 4.0) -> SDFGrid:
+        """Signed distances (libigl, fast winding-number sign, negative inside) of a triangle mesh.
 
         ``bbox`` is ``(bbox_min, bbox_max)``; when None it is the mesh's bounds
         grown on every side by ``margin`` times their largest extent. The mesh
         may extend past an explicit box (a local band around a seam).
-        """
-        import igl
 
+        Distances are exact within ``band`` voxels of the surface. Farther nodes
+        take a coarse grid's trilinear estimate shrunk toward zero by its worst
+        error, so they never overstate the distance (sphere tracing stays safe)
+        and keep their sign; this cuts the libigl queries by about 10x.
+        """
         v = np.array(vertices, dtype=np.float64)
         f = np.array(faces)
         if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.all(np.isfinite(v)):
@@ -238,11 +242,9 @@ class SDFGrid:
             lo, hi = lo - pad, hi + pad
         else:
             lo, hi = bbox
-        empty = cls(np.zeros(_resolution(resolution)[::-1], np.float32), lo, hi)
-        p = np.array(empty.node_positions().numpy(), np.float64).T
-        s, *_ = igl.signed_distance(p, v, f.astype(np.int64),
-                                    sign_type=igl.SIGNED_DISTANCE_TYPE_WINDING_NUMBER)
-        return cls(s.reshape(empty.shape), empty.bbox_min, empty.bbox_max)
+        grid = cls(np.zeros(_resolution(resolution)[::-1], np.float32), lo, hi)
+        values = _narrow_band_distance(v, f.astype(np.int64), grid, band * float(grid.voxel_size.max()))
+        return cls(values, grid.bbox_min, grid.bbox_max)
 
     # ----------------------------------------------------------------- files
 
@@ -288,6 +290,38 @@ class SDFGrid:
         else:
             raise ValueError(f"unknown SDF grid file type {path!r}: use a .vol or .npy file")
         return cls(values, lo if bbox_min is None else bbox_min, hi if bbox_max is None else bbox_max)
+
+
+def _signed_distance(v: np.ndarray, f: np.ndarray, points: np.ndarray) -> np.ndarray:
+    import igl
+
+    if len(points) == 0:
+        return np.zeros(0)
+    s, *_ = igl.signed_distance(np.ascontiguousarray(points, np.float64), v, f,
+                                sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+    return s
+
+
+def _narrow_band_distance(v: np.ndarray, f: np.ndarray, grid: SDFGrid, band: float,
+                          coarse: int = 4) -> np.ndarray:
+    """(Rz, Ry, Rx) signed distances: exact within ``band`` of the surface, conservative beyond."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    res = grid.resolution
+    axes = [grid.bbox_min[a] + grid.voxel_size[a] * np.arange(res[a]) for a in range(3)]
+    picks = [np.unique(np.r_[np.arange(0, n, coarse), n - 1]) for n in res]
+    coarse_axes = [axes[a][picks[a]] for a in range(3)]
+    cpts = np.stack(np.meshgrid(*coarse_axes, indexing="ij"), -1).reshape(-1, 3)
+    cvals = _signed_distance(v, f, cpts).reshape([len(p) for p in picks])
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    estimate = RegularGridInterpolator(coarse_axes, cvals)(pts)
+    # Trilinear interpolation of a 1-Lipschitz field errs by at most half a coarse cell's diagonal.
+    err = 0.5 * coarse * float(np.linalg.norm(grid.voxel_size))
+    near = np.abs(estimate) < band + err
+    values = estimate - np.sign(estimate) * err
+    values[near] = _signed_distance(v, f, pts[near])
+    # (x, y, z) "ij" order -> storage (z, y, x)
+    return values.reshape(res).transpose(2, 1, 0).astype(np.float32)
 
 
 def _resolution(resolution: int | Sequence[int]) -> tuple[int, int, int]:

@@ -93,7 +93,12 @@ def test_from_mesh_signed_distance():
     assert np.allclose(grid.bbox_min, 0.25) and np.allclose(grid.bbox_max, 1.75)
     p = np.array(grid.node_positions().numpy()).T
     exact = np.linalg.norm(p - 1.0, axis=1) - 0.5
-    assert np.abs(grid.to_numpy().ravel() - exact).max() < 0.01  # mesh faceting only
+    values = grid.to_numpy().ravel()
+    near = np.abs(exact) < 4 * grid.voxel_size.max()  # the exact narrow band
+    assert np.abs(values[near] - exact[near]).max() < 0.01  # mesh faceting only
+    # beyond it: the sign holds and the distance is never overstated (safe sphere tracing)
+    assert np.all(np.sign(values[~near]) == np.sign(exact[~near]))
+    assert np.all(np.abs(values) <= np.abs(exact) + 0.01)
     local = SDFGrid.from_mesh(mesh.vertices, mesh.faces, 8, bbox=((0.2, -0.3, -0.3), (0.7, 0.3, 0.3)))
     assert local.to_numpy().min() < 0 < local.to_numpy().max()  # a box cutting through the surface
 
