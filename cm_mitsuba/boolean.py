@@ -440,3 +440,19 @@ def boolean_merge(original, region, operation: str = "union", *,
                                 "move it so it overlaps the surface")
     seam = np.flatnonzero(_popcount(bits) >= 2)
     return BooleanResult(vertices, faces, face_source, vertex_source, source_index, seam, operation)
+
+
+def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh with every edge split down to at most ``max_edge`` (midpoint subdivision; shape unchanged).
+
+    An edited-region mesh M_r often has long triangles (a cylinder's sides): the
+    band around the seam then holds too few of its vertices to re-make. Its
+    vertices need not survive bit for bit, so it is refined before the Boolean.
+    """
+    import trimesh
+
+    if not max_edge > 0:
+        raise ValueError(f"refine_mesh needs max_edge > 0, got {max_edge}")
+    v, f = trimesh.remesh.subdivide_to_size(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
+                                            max_edge=float(max_edge), max_iter=20)
+    return np.asarray(v, np.float64), np.asarray(f, np.int64)

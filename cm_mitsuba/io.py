@@ -176,3 +176,20 @@ def _textured(mesh):
     if uv is not None and len(uv) != len(v):
         uv = None
     return TexturedMesh(v, f, uv=uv if texture is not None else None, texture=texture, vertex_colors=colors)
+
+
+def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
+               vertex_colors: np.ndarray | None = None) -> Path:
+    """Write a plain triangle mesh (PLY, OBJ, GLB, STL, OFF) atomically, vertices exactly as given."""
+    import trimesh
+
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"cannot write mesh format {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}")
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+    if vertex_colors is not None:
+        mesh.visual.vertex_colors = np.round(np.clip(vertex_colors, 0, 1) * 255).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        data = mesh.export(file_type=path.suffix.lower().lstrip("."))
+        tmp.write_bytes(data if isinstance(data, bytes) else data.encode())
+    return path

@@ -216,7 +216,8 @@ def _percentile_max(x: np.ndarray) -> tuple[float, float]:
 def seam_metrics(result_vertices: np.ndarray, result_faces: np.ndarray, band_vertex_mask: np.ndarray,
                  reference_vertices: np.ndarray, reference_faces: np.ndarray,
                  boolean_vertices: np.ndarray | None = None, original_vertices: np.ndarray | None = None,
-                 *, samples: int = 10_000, seed: int = 0, check_self_intersections: bool = True) -> dict:
+                 *, seam_points: np.ndarray | None = None, seam_radius: float | None = None,
+                 samples: int = 10_000, seed: int = 0, check_self_intersections: bool = True) -> dict:
     """Every seam metric of a fused mesh, as one flat dict.
 
     ================== ===============================================================
@@ -226,16 +227,21 @@ def seam_metrics(result_vertices: np.ndarray, result_faces: np.ndarray, band_ver
                        submesh of M_e^in)
     boolean_vertices   vertices of the Boolean result M_t (optional)
     original_vertices  vertices of the original mesh M_o (optional)
+    seam_points        the Boolean's seam vertices V_in (optional), with
+    seam_radius        the distance from them that counts as "at the seam"
     ================== ===============================================================
 
     Keys (lengths in mesh units, ``*_rel`` divided by the result's bounding-box diagonal):
 
     * ``dihedral_{band,outside}_{p95,max}``: degrees; an edge is in the band when
       either end is (so the band's boundary ring counts as band).
+    * ``dihedral_seam_{p95,max}`` (with ``seam_points``): edges whose midpoint lies
+      within ``seam_radius`` of the seam: where the Boolean's crease was. The band
+      figures dilute a crease with the band's flat edges; these do not.
     * ``chamfer``, ``chamfer_rel``, ``chamfer_band_to_reference``,
       ``chamfer_reference_to_band``: :func:`chamfer_distance` between the band's faces
       (all three vertices in the band) and the reference.
-    * ``step_{max,mean}`` (+ ``_rel``): :func:`boundary_step` over the band's boundary.
+    * ``step_{max,p95,mean}`` (+ ``_rel``): :func:`boundary_step` over the band's boundary.
     * ``frozen_vertices``: vertices outside the band; ``frozen_identical_to_{boolean,
       original}`` and ``..._fraction``: how many of them equal a vertex of M_t / M_o
       bit for bit (:func:`identical_vertex_mask`; matched by value, so reindexing is fine).
@@ -254,6 +260,14 @@ def seam_metrics(result_vertices: np.ndarray, result_faces: np.ndarray, band_ver
     in_band = band[angles.edges].any(axis=1)
     for name, sel in (("band", in_band), ("outside", ~in_band)):
         out[f"dihedral_{name}_p95"], out[f"dihedral_{name}_max"] = _percentile_max(angles.degrees[sel])
+    if seam_points is not None:
+        from scipy.spatial import cKDTree
+
+        if seam_radius is None or not seam_radius > 0:
+            raise ValueError("seam_metrics: seam_points needs a seam_radius > 0")
+        mid = v[angles.edges].mean(axis=1)
+        near = cKDTree(np.asarray(seam_points, np.float64)).query(mid)[0] < seam_radius
+        out["dihedral_seam_p95"], out["dihedral_seam_max"] = _percentile_max(angles.degrees[near])
 
     band_faces = band[f].all(axis=1)
     if band_faces.any():
@@ -265,9 +279,11 @@ def seam_metrics(result_vertices: np.ndarray, result_faces: np.ndarray, band_ver
                chamfer_reference_to_band=ba)
 
     step = boundary_step(v, f, band)
-    out["step_max"], out["step_mean"] = ((float(step.max()), float(step.mean())) if len(step)
-                                         else (float("nan"), float("nan")))
-    out["step_max_rel"], out["step_mean_rel"] = out["step_max"] / diag, out["step_mean"] / diag
+    nan = float("nan")
+    out["step_max"], out["step_p95"], out["step_mean"] = (
+        (float(step.max()), float(np.percentile(step, 95)), float(step.mean())) if len(step) else (nan, nan, nan))
+    for key in ("step_max", "step_p95", "step_mean"):
+        out[key + "_rel"] = out[key] / diag
 
     frozen = v[~band]
     out["frozen_vertices"] = len(frozen)

@@ -1,0 +1,316 @@
+"""The edited-region mesh M_r: the part of the generated mesh that the edit changed.
+
+Given the generated reference mesh M_e, already aligned to the original M_o
+(:func:`cm_mitsuba.align.align_similarity`), :func:`extract_region` cuts out a closed,
+outward-oriented solid M_r that a Boolean with M_o turns into the edit:
+
+* ``'insert'`` (M_o ∪ M_r): M_r is what M_e adds.  The part of M_e lying more than ``tau``
+  outside M_o, plus a *plug* under it: M_e restricted to a slab from ``sink`` below M_o's
+  surface to 2 ``tau`` above it, over the edit's footprint shrunk by ``tau / 2``.  The plug
+  overlaps M_o, so the union has a proper intersection curve where the plug's walls cross
+  M_o's surface; shrinking the footprint keeps M_e's own copy of the body surface (which
+  nearly coincides with M_o's) out of M_r.
+* ``'delete'`` (M_o − M_r): M_r is what M_e removes.  The same construction with the roles
+  swapped, applied to M_o inflated by ``sink`` along its normals, over the footprint grown
+  by ``tau / 2`` (and by the connected fillet where M_o still stands ``tau / 2`` above M_e)
+  and reaching ``sink`` below M_e's filled surface: slightly larger than the removed volume
+  on every side, so the difference leaves no skin of the old surface.
+
+"More than ``tau`` outside" is a Boolean with the ``tau``-offset surface of the other mesh
+(marching cubes of its distance field); pieces smaller than ``min_volume`` are noise and
+dropped.  The footprint test lifts each slab point to its closest surface point plus
+2 ``tau`` along the normal and asks whether that lands inside the piece.  Distances come
+from dense surface samples (k-d tree) with libigl's fast winding number for the sign.
+Solids are manifold3d Booleans in float64.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import igl
+import manifold3d
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+from skimage import measure
+
+from .boolean import clean_mesh, mesh_defects, signed_volume
+from .mesh import vertex_normals
+
+OPERATIONS = ("insert", "delete")
+
+
+class ExtractionError(ValueError):
+    """Bad input to the extraction, or nothing to extract."""
+
+
+@dataclass(repr=False)
+class Extraction:
+    """The edited-region mesh M_r and where the edit sits on the reference mesh.
+
+    ==================  ===============================================================
+    ``vertices``        (V,3) float64 vertices of M_r (closed, outward-oriented solid).
+    ``faces``           (F,3) int64 faces of M_r.
+    ``changed_mask``    (N,) bool per vertex of the reference mesh M_e: farther than
+                        ``tau`` from M_o and next to M_r (the generated edit).
+    ``operation``       ``'insert'`` (union with M_o) or ``'delete'`` (subtract from M_o).
+    ``tau``             change threshold used, in M_o units.
+    ``sink``            overlap depth used (see :func:`extract_region`).
+    ``pieces``          number of connected changed pieces kept.
+    ==================  ===============================================================
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    changed_mask: np.ndarray
+    operation: str
+    tau: float
+    sink: float
+    pieces: int
+
+    @property
+    def volume(self) -> float:
+        return signed_volume(self.vertices, self.faces)
+
+    def __repr__(self) -> str:
+        return (f"Extraction({self.operation}, vertices={len(self.vertices)}, faces={len(self.faces)}, "
+                f"volume={self.volume:.4g}, pieces={self.pieces}, changed={int(self.changed_mask.sum())}/"
+                f"{len(self.changed_mask)}, tau={self.tau:.4g}, sink={self.sink:.4g})")
+
+
+# ----------------------------------------------------------------------------------------
+# Inputs and conversions
+# ----------------------------------------------------------------------------------------
+
+def _closed_mesh(vertices, faces, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A welded, outward-oriented copy of a closed manifold mesh, or ExtractionError."""
+    try:
+        v, f = clean_mesh(vertices, faces)
+    except (TypeError, ValueError) as exc:
+        raise ExtractionError(f"{name}: {exc}") from None
+    if len(f) and not np.isfinite(v).all():
+        raise ExtractionError(f"{name}: vertices contain NaN or inf; clean the mesh first")
+    if len(f) and signed_volume(v, f) < 0:
+        f = f[:, ::-1].copy()
+    defects = mesh_defects(v, f, check_self_intersections=False)
+    if defects:
+        raise ExtractionError(f"{name} must be a closed (watertight) solid: " + "; ".join(defects))
+    return v, f
+
+
+def _solid(v: np.ndarray, f: np.ndarray, what: str) -> manifold3d.Manifold:
+    m = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(v, np.float64),
+                                              np.ascontiguousarray(f, np.uint64)))
+    if m.status() != manifold3d.Error.NoError:
+        raise ExtractionError(f"{what} is not a manifold solid ({m.status().name}); repair it first")
+    return m
+
+
+def _arrays(m: manifold3d.Manifold) -> tuple[np.ndarray, np.ndarray]:
+    mesh = m.to_mesh64()
+    return np.asarray(mesh.vert_properties, np.float64)[:, :3].copy(), np.asarray(mesh.tri_verts, np.int64)
+
+
+def _surface_area(v: np.ndarray, f: np.ndarray) -> float:
+    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+
+# ----------------------------------------------------------------------------------------
+# Distances from dense surface samples
+# ----------------------------------------------------------------------------------------
+
+class _Distance:
+    """Signed distance to a closed mesh, approximated from dense surface samples.
+
+    The unsigned part is the distance to the nearest sample (``spacing`` apart, so it
+    overestimates by at most about spacing^2 / (8 d) away from the surface); the sign is
+    libigl's fast winding number, which is robust for closed meshes.
+    """
+
+    def __init__(self, v: np.ndarray, f: np.ndarray, spacing: float, seed: int = 0):
+        self.v, self.f = v, f
+        n = int(np.clip(_surface_area(v, f) / spacing ** 2, 2000, 400_000))
+        rng = np.random.default_rng(seed)
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        area = np.linalg.norm(fn, axis=1)
+        face = rng.choice(len(f), n, p=area / area.sum())
+        r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+        w = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
+        self.points = np.einsum("nk,nkd->nd", w, v[f[face]])
+        self.normals = fn[face] / np.maximum(area[face], 1e-300)[:, None]
+        self.tree = cKDTree(self.points)
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        return _inside(self.v, self.f, points)
+
+    def unsigned(self, points: np.ndarray, band: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (inf beyond ``band``) and nearest-sample indices of ``points``."""
+        d, i = self.tree.query(points, distance_upper_bound=band)
+        return d, np.minimum(i, len(self.points) - 1)
+
+    def signed(self, points: np.ndarray) -> np.ndarray:
+        return np.where(self.inside(points), -1.0, 1.0) * self.unsigned(points)[0]
+
+    def grid(self, origin: np.ndarray, h: float, shape: tuple, band: float):
+        """Signed distance clamped to ±band on a grid (indexed [x, y, z]) and per node the
+        index of the nearest sample (-1 beyond the band).
+
+        Only nodes within ``band`` get a winding-number query; the far nodes take the sign
+        of their connected far region, one query per region.
+        """
+        axes = [origin[a] + h * np.arange(shape[a]) for a in range(3)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        d, nearest = self.unsigned(pts, band)
+        near = np.isfinite(d)
+        sign = np.ones(len(pts))
+        sign[near] = np.where(self.inside(pts[near]), -1.0, 1.0)
+        labels, count = ndimage.label(~near.reshape(shape))
+        if count:
+            first = ndimage.minimum_position(np.arange(labels.size).reshape(shape), labels, range(1, count + 1))
+            reps = np.array([np.ravel_multi_index(p, shape) for p in first])
+            region_sign = np.where(self.inside(pts[reps]), -1.0, 1.0)
+            far = ~near
+            sign[far] = region_sign[labels.ravel()[far] - 1]
+        values = sign * np.where(near, d, band)
+        return values.reshape(shape), np.where(near, nearest, -1).reshape(shape)
+
+
+def _inside(v: np.ndarray, f: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Whether ``points`` lie inside the closed mesh (v, f), by the fast winding number."""
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    return igl.fast_winding_number(v, f, np.ascontiguousarray(points, np.float64)) > 0.5
+
+
+def _grid_shape(lo: np.ndarray, hi: np.ndarray, h: float) -> tuple:
+    """Node counts of a grid of spacing ``h`` covering [lo, hi]."""
+    return tuple(int(np.ceil(e / h)) + 1 for e in hi - lo)
+
+
+def _marching_solid(values: np.ndarray, origin: np.ndarray, h: float, what: str) -> manifold3d.Manifold | None:
+    """The solid {values < 0} as a manifold (None if empty); the grid border counts as outside."""
+    vol = np.pad(values, 1, constant_values=h)
+    vol[vol == 0] = 1e-9 * h  # nodes exactly on the level create zero-area triangles
+    if vol.min() >= 0:
+        return None
+    verts, faces, _, _ = measure.marching_cubes(vol, 0.0, spacing=(h, h, h))
+    verts = verts + origin - h
+    faces = faces.astype(np.int64)
+    if signed_volume(verts, faces) < 0:
+        faces = faces[:, ::-1].copy()
+    return _solid(verts, faces, what)
+
+
+# ----------------------------------------------------------------------------------------
+# Extraction
+# ----------------------------------------------------------------------------------------
+
+def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, depth: float, margin: float,
+                    h: float, grow_into: tuple[np.ndarray, np.ndarray] | None = None) -> manifold3d.Manifold | None:
+    """The slab from ``depth`` under ``base``'s surface to 2 tau above it, over the edit's
+    footprint on that surface.
+
+    The footprint is where a surface point lifted 2 tau along its normal lands inside
+    ``piece`` by more than ``margin`` (a negative margin: within -margin outside it).  With
+    ``grow_into`` it also takes every connected stretch where the point lifted tau / 2 lies
+    inside that mesh (v, f): the thin fillet of a deleted part, thinner than tau, goes too.
+    """
+    pv, pf = _arrays(piece)
+    # The grid reaches past the piece far enough for the slab and a deleted part's fillet.
+    origin, hi = pv.min(0) - (depth + 6 * tau + 3 * h), pv.max(0) + (depth + 6 * tau + 3 * h)
+    shape = _grid_shape(origin, hi, h)
+    phi, nearest = base.grid(origin, h, shape, max(depth, 2 * tau) + 2 * h)
+    phi, nearest = phi.ravel(), nearest.ravel()
+    slab = (phi > -depth - 2 * h) & (phi < 2 * tau + 2 * h) & (nearest >= 0)
+    c, n = base.points[nearest[slab]], base.normals[nearest[slab]]
+    foot = np.full(phi.shape, h)
+    foot[slab] = _Distance(pv, pf, h / 2).signed(c + 2 * tau * n) + margin
+    if grow_into is not None:
+        grown = np.zeros(phi.shape, bool)
+        grown[slab] = _inside(*grow_into, c + 0.5 * tau * n)
+        labels, _ = ndimage.label(grown.reshape(shape) | (foot < 0).reshape(shape), np.ones((3, 3, 3)))
+        touching = np.unique(labels.ravel()[foot < 0])
+        keep = np.isin(labels.ravel(), touching[touching > 0])
+        foot = np.where(keep, np.minimum(foot, -0.5 * h), foot)
+    field = np.full(phi.shape, h)
+    field[slab] = np.maximum.reduce([-(phi[slab] + depth), phi[slab] - 2 * tau, foot[slab]])
+    return _marching_solid(field.reshape(shape), origin, h, "the footprint plug")
+
+
+def extract_region(aligned_reference_v, aligned_reference_f, original_v, original_f, operation: str = "insert",
+                   tau: float | None = None, sink: float | None = None, min_volume: float | None = None,
+                   max_grid: int = 96) -> Extraction:
+    """The edited-region solid M_r of an aligned generated mesh, for a union or a difference.
+
+    =======================  =================================================================
+    ``aligned_reference_*``  M_e in M_o's frame (closed mesh), e.g. from ``Alignment.apply``.
+    ``original_*``           M_o, the original closed mesh.
+    ``operation``            ``'insert'`` (M_e adds a part; M_r is for M_o ∪ M_r) or
+                             ``'delete'`` (M_e removes a part; M_r is for M_o − M_r).
+    ``tau``                  change threshold: M_e and M_o count as different where they are
+                             farther apart; default 1% of M_o's bounding-box diagonal.
+    ``sink``                 insert: how deep M_r reaches below M_o's surface (default 2 tau);
+                             delete: how far M_r reaches past M_o's surface and below M_e's
+                             filled surface (default tau / 10).
+    ``min_volume``           changed pieces smaller than this are noise; default (3 tau)^3.
+    ``max_grid``             largest distance-grid size along an axis (cost vs. fidelity of
+                             the offset surface and of the plug walls).
+    =======================  =================================================================
+
+    A piece that does not touch the other mesh (a floating part) gets no plug and stays
+    disjoint from M_o.
+
+    Raises :class:`ExtractionError` for an unknown operation, meshes that are not closed
+    solids, bad parameters, and when nothing differs (the generated mesh matches the
+    original).
+    """
+    if operation not in OPERATIONS:
+        raise ExtractionError(f"operation must be one of {OPERATIONS}, got {operation!r}")
+    ev, ef = _closed_mesh(aligned_reference_v, aligned_reference_f, "the aligned reference mesh")
+    ov, of = _closed_mesh(original_v, original_f, "the original mesh")
+    diag = float(np.linalg.norm(ov.max(0) - ov.min(0)))
+    tau = 0.01 * diag if tau is None else float(tau)
+    sink = (2 * tau if operation == "insert" else 0.1 * tau) if sink is None else float(sink)
+    min_volume = (3 * tau) ** 3 if min_volume is None else float(min_volume)
+    if not (np.isfinite(tau) and tau > 0 and np.isfinite(sink) and sink > 0 and min_volume >= 0):
+        raise ExtractionError(f"need tau > 0, sink > 0 and min_volume >= 0, got {tau}, {sink}, {min_volume}")
+
+    # ---------------------------- Which mesh has the extra part -------------------------
+    # insert: M_e has it over M_o.  delete: M_o (inflated by sink) has it over M_e.
+    if operation == "insert":
+        extra_v, extra_f, base_v, base_f = ev, ef, ov, of
+    else:
+        extra_v, extra_f, base_v, base_f = ov + sink * vertex_normals(ov, of), of, ev, ef
+    extra = _solid(extra_v, extra_f, "the mesh with the extra part")
+    h = max(tau / 2.5, float((base_v.max(0) - base_v.min(0)).max()) / max_grid)
+    base = _Distance(base_v, base_f, min(h, tau) / 2)
+
+    # ---------------------------- Pieces more than tau outside --------------------------
+    hg = max(tau, float((base_v.max(0) - base_v.min(0)).max() + 4 * tau) / max_grid)
+    origin, hi = base_v.min(0) - 2 * tau - 2 * hg, base_v.max(0) + 2 * tau + 2 * hg
+    shape = _grid_shape(origin, hi, hg)
+    phi = base.grid(origin, hg, shape, tau + 3 * hg)[0]
+    offset = _marching_solid(phi - tau, origin, hg, f"the {tau:.3g}-offset surface")
+    pieces = [p for p in (extra - offset).decompose() if p.volume() >= min_volume]
+    if not pieces:
+        raise ExtractionError(
+            f"the generated mesh matches the original: nothing to extract (no part of the "
+            f"{'reference' if operation == 'insert' else 'original'} lies more than tau={tau:.4g} outside "
+            f"the {'original' if operation == 'insert' else 'reference'} in a piece of volume >= {min_volume:.3g}); "
+            "check the alignment and the operation, or lower tau")
+
+    # ---------------------------- Plugs under each piece --------------------------------
+    margin = 0.5 * tau if operation == "insert" else -0.5 * tau
+    grow = None if operation == "insert" else (extra_v, extra_f)
+    parts = []
+    for piece in pieces:
+        plug = _footprint_plug(piece, base, tau, sink, margin, h, grow)
+        parts.append(piece if plug is None else piece + (extra ^ plug))
+    region = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+    rv, rf = _arrays(region)
+
+    # ---------------------------- Changed reference vertices ----------------------------
+    to_original = _Distance(ov, of, tau / 4).unsigned(ev)[0]
+    near_region = _Distance(rv, rf, tau / 4).unsigned(ev, band=sink + 3 * tau)[0]
+    changed = (to_original > tau) & np.isfinite(near_region)
+    return Extraction(rv, rf, changed, operation, tau, sink, len(pieces))

@@ -1,0 +1,87 @@
+"""Outputs of geometry blending: fused meshes, per-view supervision images, loss curve, seam report."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from .boolean import BooleanResult
+from .geometry_blend import BlendResult
+from .io import write_image, write_json, write_mesh
+from .metrics import seam_metrics
+from .plugins.sdf_normal import integrator_dict
+from .region import submesh
+from .render import normal_to_rgb
+from .sdfgrid import SDFGrid
+
+
+def render_sdf_normals(grid: SDFGrid, view) -> tuple[np.ndarray, np.ndarray]:
+    """n̂_t: the SDF's normal map (H,W,3) and coverage (H,W) from ``view``."""
+    integrator = mi.load_dict(integrator_dict(grid, max_steps=256))
+    with dr.suspend_grad():
+        image = np.array(mi.render(mi.load_dict({"type": "scene"}), sensor=view.sensor(1), integrator=integrator))
+    c = image.shape[2] - 5
+    return image[..., c:c + 3], image[..., c + 3]
+
+
+def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple[np.ndarray, np.ndarray],
+                    original_vertices: np.ndarray | None = None, seed: int = 0) -> dict:
+    """Seam metrics of the fused mesh and, on the same band, of the plain Boolean result."""
+    ref = submesh(*reference, blend.regions.e_in_faces)
+    diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
+    common = dict(seam_points=boolean.seam_points, seam_radius=0.02 * diag, seed=seed)
+    fused = seam_metrics(blend.vertices, blend.faces, blend.band_mask, ref.vertices, ref.faces,
+                         boolean_vertices=boolean.vertices, original_vertices=original_vertices, **common)
+    plain = seam_metrics(boolean.vertices, boolean.faces, blend.boolean_free, ref.vertices, ref.faces,
+                         boolean_vertices=boolean.vertices, original_vertices=original_vertices, **common)
+    return {"fused": fused, "boolean": plain, "iterations": blend.iterations_run,
+            "seconds": blend.seconds, "interrupted": blend.interrupted, "timings": blend.timings,
+            "eps0": blend.regions.eps0, "eps1": blend.regions.eps1}
+
+
+def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendResult,
+                          reference: tuple[np.ndarray, np.ndarray], original_vertices: np.ndarray | None = None,
+                          views: int | None = None) -> dict:
+    """Write fused.{ply,obj,glb}, boolean.ply, band.npy, per-view images, loss_curve.png, geometry.json."""
+    out = Path(out)
+    files = [write_mesh(out / f"fused.{ext}", blend.vertices, blend.faces) for ext in ("ply", "obj", "glb")]
+    files.append(write_mesh(out / "boolean.ply", boolean.vertices, boolean.faces))
+    np.save(out / "band.npy", blend.band_mask)
+    for k, t in enumerate(blend.targets[:views]):
+        n_hat, cov = render_sdf_normals(blend.grid, t.view)
+        images = {"n_t": normal_to_rgb(t.n_t), "n_e": normal_to_rgb(t.n_e), "n_p": normal_to_rgb(t.n_p),
+                  "n_hat": normal_to_rgb(n_hat, cov), "mask": t.mask_opt.astype(np.float32)}
+        for name, img in images.items():
+            files.append(write_image(out / "views" / f"view{k}_{name}.png", img))
+    if blend.losses:
+        files.append(write_loss_curve(out / "loss_curve.png", blend.losses))
+    report = geometry_report(boolean, blend, reference, original_vertices)
+    report["files"] = [str(f) for f in files]
+    files.append(write_json(out / "geometry.json", report))
+    return report
+
+
+def write_loss_curve(path: Path, losses: list[float]) -> Path:
+    """L_geo per iteration, log scale, with a running median."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import atomic_path
+
+    y = np.asarray(losses)
+    k = max(1, len(y) // 50)
+    smooth = np.array([np.median(y[max(0, i - k):i + k + 1]) for i in range(len(y))])
+    fig, ax = plt.subplots(figsize=(5, 3), dpi=100)
+    ax.semilogy(y, color="0.75", lw=0.8, label="L_geo")
+    ax.semilogy(smooth, color="C0", lw=1.5, label="running median")
+    ax.set_xlabel("iteration")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path

@@ -1,0 +1,118 @@
+"""Extraction of the edited-region mesh M_r from an aligned generated mesh.
+
+Ground truth comes from :mod:`cm_mitsuba.procedural`, compared by manifold3d volumes:
+
+* insertion: the parts outside M_o, ``M_r - M_o`` against ``primitive - M_o`` (M_e's
+  smooth-union fillet is not in the primitive, so it counts against us);
+* deletion: the removed volume ``M_o - M_e`` within the edit radius around the edit
+  point; outside it M_o and M_e differ only by their tessellations, a shell thinner
+  than 0.1% of the diagonal that belongs to no edit.
+"""
+from __future__ import annotations
+
+import manifold3d
+import numpy as np
+import pytest
+import trimesh
+
+from cm_mitsuba import objects, procedural
+from cm_mitsuba.align import align_similarity
+from cm_mitsuba.boolean import boolean_merge, mesh_defects
+from cm_mitsuba.extract import Extraction, ExtractionError, extract_region
+
+
+def _solid(v, f) -> manifold3d.Manifold:
+    return manifold3d.Manifold(manifold3d.Mesh64(np.asarray(v, np.float64), np.asarray(f, np.uint64)))
+
+
+def _iou(a: manifold3d.Manifold, b: manifold3d.Manifold) -> float:
+    return (a ^ b).volume() / (a + b).volume()
+
+
+@pytest.fixture(scope="module")
+def cylinder_insert():
+    return procedural.builtin_case("sphere_cylinder_insert")
+
+
+@pytest.fixture(scope="module")
+def bump_delete():
+    return procedural.builtin_case("bump_delete")
+
+
+def _check_solid(x: Extraction) -> None:
+    assert mesh_defects(x.vertices, x.faces, check_self_intersections=False) == []
+    assert x.volume > 0
+
+
+def test_insertion_matches_the_primitive(cylinder_insert):
+    e = cylinder_insert
+    reference_copy = e.reference[0].copy()
+    x = extract_region(*e.reference, *e.original, "insert")
+    assert np.array_equal(e.reference[0], reference_copy)
+    _check_solid(x)
+    mo, mr = _solid(*e.original), _solid(x.vertices, x.faces)
+    assert _iou(mr - mo, _solid(*e.region) - mo) >= 0.9
+    # M_r sinks into M_o, so the union has a proper intersection curve ...
+    assert (mr ^ mo).volume() > 0.02 * mr.volume()
+    merged = boolean_merge(e.original, (x.vertices, x.faces), "union")
+    assert len(merged.seam_vertices) > 20
+    # ... and M_o ∪ M_r reproduces the generated mesh.
+    assert _iou(_solid(merged.vertices, merged.faces), _solid(*e.reference)) >= 0.98
+    # Changed vertices: many, and all of them at the edit.
+    changed = e.reference[0][x.changed_mask]
+    assert x.changed_mask.shape == (len(e.reference[0]),) and len(changed) > 100
+    assert np.linalg.norm(changed - e.seam_hint.point, axis=1).max() <= e.edit_radius
+    assert "insert" in repr(x) and "pieces=1" in repr(x)
+
+
+def test_deletion_matches_the_removed_volume(bump_delete):
+    e = bump_delete
+    x = extract_region(*e.reference, *e.original, "delete")
+    _check_solid(x)
+    mo, me, mr = _solid(*e.original), _solid(*e.reference), _solid(x.vertices, x.faces)
+    near_edit = manifold3d.Manifold.sphere(e.edit_radius, 64).translate(tuple(e.seam_hint.point))
+    removed = (mo - me) ^ near_edit
+    assert _iou(mr, removed) >= 0.9
+    # Slightly larger than the removed part: the difference leaves (almost) nothing of it.
+    assert (removed - mr).volume() <= 0.03 * removed.volume()
+    merged = boolean_merge(e.original, (x.vertices, x.faces), "difference", check_self_intersections=False)
+    assert len(merged.seam_vertices) > 20
+    assert _iou(_solid(merged.vertices, merged.faces), me) >= 0.99
+
+
+def test_align_then_extract_on_spot(shared_meshes):
+    mesh = trimesh.load(shared_meshes / "spot" / "spot_triangulated.obj", force="mesh")
+    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)  # weld the UV seams
+    e = procedural.insertion(mesh.vertices, mesh.faces, "cylinder", direction=(0.2, 1.0, 0.3), size=0.12,
+                             resolution=80)
+    diag = procedural.bounding_diagonal(e.original[0])
+    generated = procedural.apply_transform(e.reference[0], procedural.random_similarity(3, diagonal=diag))
+    a = align_similarity(generated, e.reference[1], *e.original)
+    x = extract_region(a.apply(generated), e.reference[1], *e.original, "insert")
+    _check_solid(x)
+    mo = _solid(*e.original)
+    assert _iou(_solid(x.vertices, x.faces) - mo, _solid(*e.region) - mo) >= 0.9
+
+
+@pytest.mark.parametrize("operation", ["insert", "delete"])
+def test_no_change_raises(operation):
+    ball = objects.sphere(subdivisions=3)
+    finer = trimesh.remesh.subdivide(ball.vertices, ball.faces)  # same surface, new tessellation
+    with pytest.raises(ExtractionError, match="matches the original: nothing to extract"):
+        extract_region(*finer, ball.vertices, ball.faces, operation)
+
+
+def test_bad_input_raises(cylinder_insert):
+    (ev, ef), (ov, of) = cylinder_insert.reference, cylinder_insert.original
+    with pytest.raises(ExtractionError, match="operation must be one of"):
+        extract_region(ev, ef, ov, of, "union")
+    with pytest.raises(ExtractionError, match="watertight"):
+        extract_region(ev, ef[1:], ov, of, "insert")
+    bad = ov.copy()
+    bad[0] = np.nan
+    with pytest.raises(ExtractionError, match="NaN"):
+        extract_region(ev, ef, bad, of, "insert")
+    with pytest.raises(ExtractionError, match="empty"):
+        extract_region(np.zeros((0, 3)), np.zeros((0, 3), int), ov, of, "insert")
+    with pytest.raises(ExtractionError, match="tau"):
+        extract_region(ev, ef, ov, of, "insert", tau=-1.0)

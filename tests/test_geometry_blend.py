@@ -1,0 +1,182 @@
+"""Poisson geometry blending on the built-in cases: a seamless seam, and nothing else moves."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cm_mitsuba import geometry_blend, procedural
+from cm_mitsuba.boolean import BooleanMergeError, MeshDefectError
+from cm_mitsuba.geometry_blend import BlendConfig, fuse_geometry
+from cm_mitsuba.geometry_outputs import geometry_report, save_geometry_outputs
+from cm_mitsuba.metrics import identical_vertex_mask
+
+# The acceptance runs use the default settings but fewer iterations than the benchmark's 1000,
+# to keep the suite within its time budget; the criteria hold from ~300 iterations on.
+ITERATIONS = 400
+
+
+def _run(case: str, iterations: int = ITERATIONS):
+    edit = procedural.builtin_case(case)
+    boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, edit.operation,
+                                   BlendConfig(iterations=iterations, progress=False))
+    return edit, boolean, blend, geometry_report(boolean, blend, edit.reference, edit.original[0])
+
+
+@pytest.fixture(scope="module")
+def insertion():
+    return _run("sphere_cylinder_insert")
+
+
+@pytest.fixture(scope="module")
+def deletion():
+    return _run("bump_delete")
+
+
+@pytest.fixture(scope="module")
+def mismatched():
+    return _run("mismatched_insert")
+
+
+def _frozen_checks(edit, boolean, blend):
+    fused = blend.vertices
+    outside = ~blend.band_mask
+    # every vertex outside M_t^opt is a Boolean vertex, bit for bit
+    assert identical_vertex_mask(fused[outside], boolean.vertices).all()
+    # every vertex of M_o farther than eps0 from V_in is still there, bit for bit (but for those a
+    # deletion removes: they lie inside the cut)
+    from cm_mitsuba.region import distance_to_seam
+    far = distance_to_seam(edit.original[0], boolean.seam_points) >= blend.regions.eps0
+    if edit.operation == "difference":
+        from cm_mitsuba.procedural import mesh_signed_distance
+        far &= mesh_signed_distance(*edit.region, edit.original[0]) > 0
+    assert far.sum() > 0.5 * len(far)
+    assert identical_vertex_mask(edit.original[0][far], fused).all()
+
+
+@pytest.mark.parametrize("name", ["insertion", "deletion", "mismatched"])
+def test_outside_the_band_is_bit_identical_and_output_valid(name, request):
+    edit, boolean, blend, report = request.getfixturevalue(name)
+    _frozen_checks(edit, boolean, blend)
+    fused = report["fused"]
+    assert fused["watertight"] and fused["edge_manifold"] and fused["vertex_manifold"]
+    assert fused["consistently_oriented"] and fused["positive_volume"]
+    assert fused["self_intersecting_pairs"] == 0 and fused["degenerate_faces"] == 0
+
+
+@pytest.mark.parametrize("name", ["insertion", "deletion"])
+def test_seam_becomes_smooth_and_follows_the_reference(name, request):
+    _, _, _, report = request.getfixturevalue(name)
+    fused, plain = report["fused"], report["boolean"]
+    assert fused["dihedral_band_p95"] <= 15.0
+    assert fused["dihedral_seam_max"] < 0.5 * plain["dihedral_seam_max"]
+    assert fused["chamfer_band_to_reference"] <= 0.3 * plain["chamfer_band_to_reference"]
+
+
+def test_insertion_removes_the_boolean_crease(insertion):
+    _, _, _, report = insertion
+    assert report["boolean"]["dihedral_seam_p95"] > 60  # the plain union's crease
+    assert report["fused"]["dihedral_seam_p95"] < 25
+
+
+def test_mismatched_reference_leaves_no_step(mismatched):
+    edit, boolean, blend, report = mismatched
+    assert report["fused"]["step_max_rel"] <= 0.002
+    # copying M_e^in verbatim instead (free vertices snapped onto M_e) leaves the ~1% step
+    import igl
+    from cm_mitsuba.metrics import boundary_step
+    naive = boolean.vertices.copy()
+    free = blend.boolean_free
+    _, _, closest = igl.point_mesh_squared_distance(naive[free], *edit.reference)
+    naive[free] = closest
+    step = boundary_step(naive, boolean.faces, free).max() / report["fused"]["diagonal"]
+    assert step > 0.005 and step > 4 * report["fused"]["step_max_rel"]
+
+
+def test_outputs_are_written(insertion, tmp_path):
+    edit, boolean, blend, _ = insertion
+    report = save_geometry_outputs(tmp_path, boolean, blend, edit.reference, edit.original[0], views=2)
+    for name in ("fused.ply", "fused.obj", "fused.glb", "boolean.ply", "loss_curve.png", "geometry.json",
+                 "views/view0_n_p.png", "views/view1_n_hat.png", "views/view0_mask.png"):
+        assert (tmp_path / name).is_file(), name
+    assert not [p for p in tmp_path.rglob(".*") if p.is_file()]  # no temporary files left
+    import trimesh
+    back = trimesh.load(tmp_path / "fused.ply", process=False)
+    assert np.array_equal(np.asarray(back.faces), blend.faces)
+    assert report["fused"]["band_vertices"] == int(blend.band_mask.sum())
+
+
+def test_interrupt_keeps_the_best_mesh(monkeypatch):
+    edit = procedural.builtin_case("sphere_cylinder_insert")
+
+    class Bar:
+        calls = 0
+
+        def update(self, n):
+            Bar.calls += 1
+            if Bar.calls == 25:
+                raise KeyboardInterrupt
+
+        def set_postfix(self, **kw):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(geometry_blend, "_progress", lambda cfg: Bar())
+    boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, "union",
+                                   BlendConfig(iterations=200, bind_every=10, image_size=48, grid_resolution=40))
+    assert blend.interrupted and blend.iterations_run == 25  # the 25th finished, then Ctrl-C
+    report = geometry_report(boolean, blend, edit.reference)
+    assert report["fused"]["watertight"]
+
+
+def test_bad_input_gets_one_clear_error():
+    edit = procedural.builtin_case("sphere_cylinder_insert")
+    v, f = edit.original
+    far = (edit.region[0] + 10.0, edit.region[1])
+    with pytest.raises(BooleanMergeError, match="(?i)intersect|touch"):
+        fuse_geometry(edit.original, far, edit.reference, "union", BlendConfig(iterations=0))
+    bad = v.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(MeshDefectError, match="(?i)nan"):
+        fuse_geometry((bad, f), edit.region, edit.reference, "union", BlendConfig(iterations=0))
+    with pytest.raises(MeshDefectError, match="(?i)empty"):
+        fuse_geometry((np.zeros((0, 3)), np.zeros((0, 3), int)), edit.region, edit.reference, "union",
+                      BlendConfig(iterations=0))
+    with pytest.raises(BooleanMergeError, match="(?i)operation"):
+        fuse_geometry(edit.original, edit.region, edit.reference, "subtract", BlendConfig(iterations=0))
+
+
+def test_inputs_are_not_modified():
+    edit = procedural.builtin_case("sphere_cylinder_insert")
+    copies = [a.copy() for a in (*edit.original, *edit.region, *edit.reference)]
+    fuse_geometry(edit.original, edit.region, edit.reference, "union",
+                  BlendConfig(iterations=5, image_size=32, grid_resolution=32, progress=False))
+    for a, b in zip((*edit.original, *edit.region, *edit.reference), copies):
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("folder, name", [("spot", "spot_triangulated.obj"), ("bob", "bob_tri.obj"),
+                                          ("od_fish", "fish.obj"), ("od_penguin", "penguin.obj")])
+def test_real_meshes(shared_meshes, folder, name):
+    from cm_mitsuba.boolean import clean_mesh
+    from cm_mitsuba.io import load_mesh
+
+    mesh = load_mesh(shared_meshes / folder / name)
+    v, f = clean_mesh(mesh.vertices, mesh.faces)
+    edit = procedural.insertion(v, f, "cylinder", size=0.12, seed=1)
+    boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, "union",
+                                   BlendConfig(iterations=120, image_size=64, progress=False))
+    _frozen_checks(edit, boolean, blend)
+    report = geometry_report(boolean, blend, edit.reference, edit.original[0])["fused"]
+    assert report["watertight"] and report["edge_manifold"] and report["self_intersecting_pairs"] == 0
+    assert report["dihedral_seam_max"] < geometry_report(boolean, blend, edit.reference)["boolean"]["dihedral_seam_max"]
+
+
+def test_open_photoscan_is_refused_clearly(shared_meshes):
+    from cm_mitsuba.io import load_mesh
+
+    mesh = load_mesh(shared_meshes / "od_demosthenes" / "demosthenes-low-res.obj")
+    ball = procedural.objects.sphere(2, radius=0.05, center=mesh.vertices[0])
+    with pytest.raises(MeshDefectError, match="open boundary"):
+        fuse_geometry((mesh.vertices, mesh.faces), (ball.vertices, ball.faces), (ball.vertices, ball.faces), "union")
