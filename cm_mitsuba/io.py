@@ -165,31 +165,30 @@ def _textured(mesh):
     v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
     visual = mesh.visual
     uv = getattr(visual, "uv", None)
-    texture = None
     material = getattr(visual, "material", None)
     image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
-    if uv is not None and image is not None:
-        texture = np.asarray(image.convert("RGB"), np.float32) / 255.0
+    texture = _rgb(image) if uv is not None and image is not None else None
+    mr_image = getattr(material, "metallicRoughnessTexture", None)
+    metallic_roughness = _rgb(mr_image) if uv is not None and mr_image is not None else None
+    roughness = getattr(material, "roughnessFactor", None)
+    metallic = getattr(material, "metallicFactor", None)
     colors = None
     if getattr(visual, "kind", None) == "vertex":
         colors = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
     if uv is not None and len(uv) != len(v):
         uv = None
-    return TexturedMesh(v, f, uv=uv if texture is not None else None, texture=texture, vertex_colors=colors)
+    keep_uv = texture is not None or metallic_roughness is not None
+    # glTF's defaults for absent factors are 1.0 (spec 3.9.2); other formats carry no PBR factors.
+    gltf = type(material).__name__ == "PBRMaterial"
+    return TexturedMesh(v, f, uv=uv if keep_uv else None, texture=texture, vertex_colors=colors,
+                        roughness=roughness if roughness is not None else (1.0 if gltf else 0.6),
+                        metallic=metallic if metallic is not None else (1.0 if gltf else 0.0),
+                        metallic_roughness=metallic_roughness)
 
 
-def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
-               vertex_colors: np.ndarray | None = None) -> Path:
-    """Write a plain triangle mesh (PLY, OBJ, GLB, STL, OFF) atomically, vertices exactly as given."""
-    import trimesh
-
-    path = Path(path)
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise InputError(f"cannot write mesh format {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}")
-    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
-    if vertex_colors is not None:
-        mesh.visual.vertex_colors = np.round(np.clip(vertex_colors, 0, 1) * 255).astype(np.uint8)
-    with atomic_path(path) as tmp:
-        data = mesh.export(file_type=path.suffix.lower().lstrip("."))
-        tmp.write_bytes(data if isinstance(data, bytes) else data.encode())
-    return path
+def _rgb(image) -> np.ndarray:
+    """A PIL image as float32 RGB in [0, 1]; grayscale, RGBA and 16-bit images are converted."""
+    if image.mode in ("I;16", "I;16B", "I;16L", "I"):
+        data = np.asarray(image, np.float32) / (65535.0 if image.mode != "I" else max(float(np.max(image)), 1.0))
+        return np.repeat(data[..., None], 3, axis=2)
+    return np.asarray(image.convert("RGB"), np.float32) / 255.0

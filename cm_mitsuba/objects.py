@@ -24,6 +24,10 @@ class TexturedMesh:
     ``vertex_colors``    (V,3) float32 RGB in [0,1], or ``None``.
     ``uv_faces``         (F,3) int64 indices into ``uv`` (OBJ-style, so UV seams do not
                          split the geometry), or ``None`` when ``uv`` is per vertex (T = V).
+    ``roughness``        scalar roughness factor (glTF ``roughnessFactor``), default 0.6.
+    ``metallic``         scalar metallic factor (glTF ``metallicFactor``), default 0.
+    ``metallic_roughness`` (H,W,3) float32 glTF metallic-roughness image (G = roughness,
+                         B = metallic, multiplied by the factors), or ``None``.
     ===================  ================================================================
 
     Arrays are copied on construction, so the caller's arrays are never aliased.
@@ -35,6 +39,9 @@ class TexturedMesh:
     texture: np.ndarray | None = None
     vertex_colors: np.ndarray | None = None
     uv_faces: np.ndarray | None = None
+    roughness: float = 0.6
+    metallic: float = 0.0
+    metallic_roughness: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.array(self.vertices, dtype=np.float64).reshape(-1, 3)
@@ -54,6 +61,11 @@ class TexturedMesh:
                 raise ValueError(f"texture must be (H,W,3), got {self.texture.shape}")
         if self.vertex_colors is not None:
             self.vertex_colors = np.array(self.vertex_colors, dtype=np.float32).reshape(len(self.vertices), 3)
+        if self.metallic_roughness is not None:
+            self.metallic_roughness = np.array(self.metallic_roughness, dtype=np.float32)
+            if self.metallic_roughness.ndim != 3 or self.metallic_roughness.shape[2] != 3:
+                raise ValueError(f"metallic_roughness must be (H,W,3), got {self.metallic_roughness.shape}")
+        self.roughness, self.metallic = float(self.roughness), float(self.metallic)
 
     def per_vertex_uv(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(vertices, faces, uv)`` with one UV per vertex, duplicating vertices on UV seams.
