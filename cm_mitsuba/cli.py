@@ -34,6 +34,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", action="store_true", help="reduced iterations and resolution (a quick look)")
     _common(p)
 
+    p = sub.add_parser("edit", help="run an edit described by an edit-spec JSON file",
+                       description="Run every stage of an edit (render, 2D edit, lift, align, extract, "
+                                   "geometry and texture fusion) from an edit spec, e.g. scenes/insert/edit.json.")
+    p.add_argument("spec", type=Path, help="edit spec (JSON)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<spec folder name>)")
+    p.add_argument("--fast", action="store_true", help="reduced iterations and resolution")
+    _common(p)
+
+    p = sub.add_parser("fuse", help="fuse an aligned region mesh into a mesh (Boolean + Poisson blending)",
+                       description="Boolean-merge an edited-region mesh M_r with M_o and blend the seam toward "
+                                   "the aligned reference mesh M_e (all three already in one frame).")
+    p.add_argument("original", help="M_o mesh file")
+    p.add_argument("region", help="M_r mesh file (closed)")
+    p.add_argument("reference", help="M_e mesh file, aligned with M_o")
+    p.add_argument("--operation", choices=("union", "difference"), default="union")
+    p.add_argument("--iterations", type=int, default=1000)
+    p.add_argument("--out", type=Path, default=Path("out/fuse"), help="output folder")
+    _common(p)
+
     p = sub.add_parser("render", help="render a mesh file (PBR shaded, albedo, normals) to PNGs",
                        description="Render a mesh (OBJ/PLY/GLB/glTF/STL/OFF) or a built-in object with "
                                    "Mitsuba through the package's PBR and mesh passes.")

@@ -69,13 +69,48 @@ def metrics(args: argparse.Namespace) -> dict:
     return report
 
 
-def demo(args: argparse.Namespace) -> dict:
-    mesh = objects.textured_rounded_cube()
-    size, spp = (128, 16) if args.fast else (384, 64)
-    views = cameras.rig(mesh.vertices, n_views=2, elevations=(25.0,), resolution=size, azimuth_offset=30.0)
-    files = render_views(mesh, args.out, views, spp, prefix="before_")
-    report = {"object": "builtin:cube", "files": files}
-    write_json(args.out / "report.json", report)
+def edit(args: argparse.Namespace) -> dict:
+    from .pipeline import run_edit
+    from .spec import load_spec
+
+    spec = load_spec(args.spec)
+    spec.seed = args.seed if args.seed else spec.seed
+    out = args.out or Path("out") / args.spec.resolve().parent.name
+    result = run_edit(spec, out, progress=not args.quiet, fast=args.fast)
     if not args.json:
-        print(f"demo: wrote {len(files)} images and report.json to {args.out}")
+        print(f"edit: wrote {len(result.files)} files and report.json to {out}")
+    return result.report
+
+
+def fuse(args: argparse.Namespace) -> dict:
+    from .boolean import clean_mesh
+    from .geometry_blend import BlendConfig, fuse_geometry
+    from .geometry_outputs import save_geometry_outputs
+
+    meshes = [load_mesh(p) for p in (args.original, args.region, args.reference)]
+    original, region, reference = (clean_mesh(m.vertices, m.faces) for m in meshes)
+    if args.iterations < 0:
+        raise InputError("--iterations must be >= 0")
+    cfg = BlendConfig(iterations=args.iterations, progress=not args.quiet, seed=args.seed)
+    boolean, blend = fuse_geometry(original, region, reference, args.operation, cfg)
+    report = save_geometry_outputs(args.out, boolean, blend, reference, original[0])
+    if not args.json:
+        f, b = report["fused"], report["boolean"]
+        print(f"fuse: seam dihedral max {b['dihedral_seam_max']:.1f}° -> {f['dihedral_seam_max']:.1f}°, "
+              f"outputs in {args.out}")
     return report
+
+
+def demo(args: argparse.Namespace) -> dict:
+    """The default edit on the built-in textured cube: insert a part with the procedural backends."""
+    from .pipeline import run_edit
+    from .spec import Camera, EditSpec
+
+    size = 256 if args.fast else 512
+    spec = EditSpec(mesh="builtin:cube", operation="insert", prompt="add a handle-like cylinder on top",
+                    camera=Camera(origin=(2.4, 2.0, 2.8), width=size, height=size),
+                    fusion={"kind": "cylinder", "direction": [0.35, 1.0, 0.25], "size": 0.22}, seed=args.seed)
+    result = run_edit(spec, args.out, progress=not args.quiet, fast=args.fast)
+    if not args.json:
+        print(f"demo: wrote {len(result.files)} files and report.json to {args.out}")
+    return result.report
