@@ -207,6 +207,39 @@ def _truncated_error(d: np.ndarray, cap: float) -> float:
     return float((np.minimum(d, cap) ** 2).mean())
 
 
+@dataclass
+class _ColourCheck:
+    """Colour disagreement of a fit: breaks ties between geometrically equivalent poses."""
+
+    src_points: np.ndarray
+    src_colors: np.ndarray
+    tgt: cKDTree
+    tgt_colors: np.ndarray
+
+    @classmethod
+    def of(cls, sv, source_colors, tv, target_colors, src: "_Cloud", tgt: "_Cloud") -> "_ColourCheck | None":
+        if source_colors is None or target_colors is None:
+            return None
+        sc, tc = (np.asarray(c, np.float64).reshape(-1, 3) for c in (source_colors, target_colors))
+        if len(sc) != len(sv) or len(tc) != len(tv):
+            raise AlignmentError("source_colors / target_colors need one RGB row per vertex")
+        # colours of the normalised samples, from their nearest vertices
+        s_idx = cKDTree(sv).query(src.points * src.radius + src.centre)[1]
+        t_idx = cKDTree(tv).query(tgt.points * tgt.radius + tgt.centre)[1]
+        return cls(src.points, sc[s_idx], tgt.tree, tc[t_idx])
+
+    def error(self, s: float, rot: np.ndarray, t: np.ndarray) -> float:
+        mapped = s * self.src_points @ rot.T + t
+        return float(np.abs(self.src_colors - self.tgt_colors[self.tgt.query(mapped)[1]]).mean())
+
+    def rank(self, candidates: list, geometric, pose, slack: float) -> list:
+        """Candidates within ``slack`` x the best geometric score first, by colour error."""
+        best = geometric(candidates[0])
+        close = [c for c in candidates if geometric(c) <= slack * best + 1e-12]
+        close.sort(key=lambda c: self.error(*pose(c)))
+        return close + [c for c in candidates if not any(c is k for k in close)]
+
+
 def _coarse_icp(src: _Cloud, tgt: _Cloud, rot: np.ndarray, i_src, i_tgt, trim: float, iterations: int,
                 cap: float):
     """Robust symmetric point-to-point ICP with scale from rotation ``rot``; (score, s, R, t).
@@ -267,7 +300,8 @@ def _starting_rotations(src: _Cloud, tgt: _Cloud, count: int, rng: np.random.Gen
 
 def align_similarity(source_v, source_f, target_v, target_f, n_starts: int = 64, trim: float = 0.9,
                      seed: int = 0, samples: int = 20000, inlier_tol: float = 0.01,
-                     max_rms: float = 0.005, min_inliers: float = 0.5) -> Alignment:
+                     max_rms: float = 0.005, min_inliers: float = 0.5,
+                     source_colors=None, target_colors=None) -> Alignment:
     """The similarity that lays the source mesh (M_e) onto the target mesh (M_o).
 
     =================  ======================================================================
@@ -309,6 +343,9 @@ def align_similarity(source_v, source_f, target_v, target_f, n_starts: int = 64,
     coarse = [_coarse_icp(small_src, small_tgt, r, i_src, i_tgt, trim, 15, cap)
               for r in _starting_rotations(src, tgt, int(n_starts), rng)]
     coarse.sort(key=lambda c: c[0])
+    colours = _ColourCheck.of(sv, source_colors, tv, target_colors, small_src, small_tgt)
+    if colours is not None:  # symmetric bodies: among geometric near-ties the colours decide
+        coarse = colours.rank(coarse, lambda c: c[0], lambda c: c[1:4], 1.5)
 
     # ---------------------------- Point-to-plane refinement -----------------------------
     big = min(4000, int(samples))
@@ -316,7 +353,10 @@ def align_similarity(source_v, source_f, target_v, target_f, n_starts: int = 64,
     cap = max(tol, 2 * tgt.spacing)
     # A few steps pick the best of the leading starts; only the winner runs to convergence.
     tried = [_plane_icp(src, tgt, s, r, t, i_src, i_tgt, trim, cap, 6) for _, s, r, t in coarse[:6]]
-    _, s, rot, t, _ = min(tried, key=lambda c: _truncated_error(c[4], cap))
+    tried.sort(key=lambda c: _truncated_error(c[4], cap))
+    if colours is not None:
+        tried = colours.rank(tried, lambda c: _truncated_error(c[4], cap), lambda c: c[1:4], 1.3)
+    _, s, rot, t, _ = tried[0]
     rms, s, rot, t, d_all = _plane_icp(src, tgt, s, rot, t, i_src, i_tgt, trim, cap, 50)
 
     # ---------------------------- Back to world units -----------------------------------

@@ -31,10 +31,17 @@ def atomic_path(path: str | os.PathLike):
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; outputs get the usual mode
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_json(path: str | os.PathLike, data: dict) -> Path:
@@ -175,6 +182,8 @@ def _textured(mesh):
     colors = None
     if getattr(visual, "kind", None) == "vertex":
         colors = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
+    else:
+        colors = _ply_float_colors(mesh)
     if uv is not None and len(uv) != len(v):
         uv = None
     keep_uv = texture is not None or metallic_roughness is not None
@@ -192,3 +201,33 @@ def _rgb(image) -> np.ndarray:
         data = np.asarray(image, np.float32) / (65535.0 if image.mode != "I" else max(float(np.max(image)), 1.0))
         return np.repeat(data[..., None], 3, axis=2)
     return np.asarray(image.convert("RGB"), np.float32) / 255.0
+
+
+def _ply_float_colors(mesh) -> np.ndarray | None:
+    """PLY vertex colours stored as float r, g, b (Mitsuba's convention), which trimesh skips."""
+    raw = getattr(mesh, "metadata", {}).get("_ply_raw", {}).get("vertex", {}).get("data")
+    names = getattr(getattr(raw, "dtype", None), "names", None) or ()
+    for keys in (("r", "g", "b"), ("red", "green", "blue")):
+        if all(k in names for k in keys):
+            rgb = np.stack([np.asarray(raw[k], np.float32).ravel() for k in keys], axis=1)
+            if np.issubdtype(raw[keys[0]].dtype, np.integer):
+                rgb /= 255.0
+            return rgb if len(rgb) == len(mesh.vertices) else None
+    return None
+
+
+def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
+               vertex_colors: np.ndarray | None = None) -> Path:
+    """Write a plain triangle mesh (PLY, OBJ, GLB, STL, OFF) atomically, vertices exactly as given."""
+    import trimesh
+
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"cannot write mesh format {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}")
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+    if vertex_colors is not None:
+        mesh.visual.vertex_colors = np.round(np.clip(vertex_colors, 0, 1) * 255).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        data = mesh.export(file_type=path.suffix.lower().lstrip("."))
+        tmp.write_bytes(data if isinstance(data, bytes) else data.encode())
+    return path

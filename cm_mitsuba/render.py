@@ -118,3 +118,30 @@ def normal_to_rgb(normal: np.ndarray, coverage: np.ndarray | None = None) -> np.
         cov = np.asarray(coverage, np.float32).reshape(img.shape[:2] + (1,))
         img = img * cov + (1 - cov)
     return img
+
+
+def camera_from_scene(path: str) -> "Camera":
+    """The first sensor of a Mitsuba scene XML as a :class:`~cm_mitsuba.spec.Camera`."""
+    import os
+
+    from .spec import Camera, SpecError
+
+    if not os.path.isfile(path):
+        raise SpecError(f"scene file not found: {path}")
+    try:
+        scene = mi.load_file(path)
+    except RuntimeError as exc:
+        raise SpecError(f"cannot load scene {path}: {str(exc).splitlines()[-1]}") from None
+    if not scene.sensors():
+        raise SpecError(f"scene {path} has no sensor; add the reference camera as a <sensor>")
+    sensor = scene.sensors()[0]
+    params = mi.traverse(sensor)
+    m = np.array(params["to_world"].matrix, np.float64).reshape(4, 4)
+    origin = m[:3, 3]
+    forward, up = m[:3, 2], m[:3, 1]
+    width, height = (int(x) for x in sensor.film().crop_size())
+    x_fov = float(np.asarray(params["x_fov"]).ravel()[0])
+    # View uses the smaller side's field of view
+    fov = x_fov if width <= height else float(np.degrees(2 * np.arctan(np.tan(np.radians(x_fov) / 2) * height / width)))
+    as_tuple = lambda a: tuple(float(x) for x in a)  # noqa: E731
+    return Camera(as_tuple(origin), as_tuple(origin + forward), as_tuple(up), fov, width, height)

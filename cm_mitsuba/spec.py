@@ -48,9 +48,14 @@ class Backend:
 
 @dataclass
 class EditSpec:
-    """Everything one edit needs. ``mesh`` is a file path (or ``builtin:NAME``)."""
+    """Everything one edit needs. ``mesh`` is a file path (or ``builtin:NAME``).
+
+    ``scene`` optionally names a Mitsuba scene XML holding the object, lights and
+    the reference sensor; its first sensor then replaces ``camera``.
+    """
 
     mesh: str
+    scene: str = ""
     operation: str = "insert"
     prompt: str = ""
     arrows: list[Arrow] = field(default_factory=list)
@@ -91,6 +96,8 @@ def spec_from_dict(data: dict, base: str | os.PathLike | None = None) -> EditSpe
     if base is not None and not mesh.startswith("builtin:") and not os.path.isabs(mesh):
         mesh = str(Path(base) / mesh)
     d["mesh"] = mesh
+    if d.get("scene") and base is not None and not os.path.isabs(d["scene"]):
+        d["scene"] = str(Path(base) / d["scene"])
     try:
         d["camera"] = Camera(**d.get("camera", {}))
         d["arrows"] = [Arrow(tuple(a["start"]), tuple(a["end"])) for a in d.get("arrows", [])]

@@ -1,0 +1,220 @@
+"""The whole edit, stage by stage: spec → render → edit → lift → align → extract → fuse → export.
+
+Every stage writes its results into the output folder as soon as it has them
+(atomically), so a run that fails or is interrupted keeps what it computed;
+the report says which stage stopped it.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import cameras, objects
+from .align import align_similarity
+from .backends import make_editor, make_lifter, reference_view
+from .boolean import clean_mesh
+from .extract import extract_region
+from .geometry_blend import BlendConfig, fuse_geometry
+from .geometry_outputs import save_geometry_outputs
+from .io import InputError, load_mesh, write_image, write_json, write_mesh
+from .render import camera_from_scene, mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
+from .spec import EditSpec
+from .texture import HarmonizationConfig
+from .texture_fuse import fuse_texture
+from .texture_regions import transfer_colors
+
+#: spec operation -> (extraction operations, Boolean operation)
+_PLAN = {"insert": (("insert",), "union"), "delete": (("delete",), "difference"),
+         "replace": (("delete", "insert"), "replace"), "drag": (("delete", "insert"), "replace")}
+
+
+@dataclass
+class EditResult:
+    """What a run produced: the report and where its files are."""
+
+    out: Path
+    report: dict
+    fused: list[objects.TexturedMesh] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)
+
+    def __repr__(self) -> str:
+        return f"EditResult(out={str(self.out)!r}, stages={list(self.report.get('stages', {}))})"
+
+
+def load_original(spec: EditSpec) -> objects.TexturedMesh:
+    """M_o from the spec's mesh path or ``builtin:NAME``, welded (texture seams merged)."""
+    if spec.mesh.startswith("builtin:"):
+        name = spec.mesh.split(":", 1)[1]
+        makers = {"cube": objects.textured_rounded_cube}
+        if name not in makers:
+            raise InputError(f"unknown built-in object {name!r}; choose one of {', '.join(makers)}")
+        return makers[name]()
+    return load_mesh(spec.mesh)
+
+
+def run_edit(spec: EditSpec, out: str | Path, progress: bool = True, fast: bool = False) -> EditResult:
+    """Run every stage of ``spec``; outputs land in ``out`` (created if needed).
+
+    ``fast`` lowers iterations and resolutions for previews and tests.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report: dict = {"spec": spec.to_dict(), "stages": {}}
+    result = EditResult(out, report)
+
+    def stage(name: str, t0: float, **info) -> None:
+        report["stages"][name] = {"seconds": round(time.perf_counter() - t0, 3), **info}
+        write_json(out / "report.json", report)
+
+    try:
+        _run(spec, out, progress, fast, result, stage)
+    except BaseException as exc:
+        report["failed"] = {"error": f"{type(exc).__name__}: {exc}"}
+        write_json(out / "report.json", report)
+        raise
+    return result
+
+
+def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResult, stage) -> None:
+    files = result.files
+    # ------------------------------------------------------------ render
+    t0 = time.perf_counter()
+    original = load_original(spec)
+    if spec.scene:
+        spec.camera = camera_from_scene(spec.scene)
+    view = reference_view(spec.camera)
+    spp = 16 if fast else 64
+    before = to_srgb(render_pbr(mitsuba_mesh(original), view, spp=spp)["rgb"])
+    files.append(str(write_image(out / "reference.png", before)))
+    stage("render", t0, vertices=len(original.vertices), faces=len(original.faces))
+
+    # -------------------------------------------------------------- edit
+    t0 = time.perf_counter()
+    edited = make_editor(spec.editor).edit(before, spec, original)
+    files.append(str(write_image(out / "edited.png", edited)))
+    stage("edit", t0, backend=spec.editor.name)
+
+    # -------------------------------------------------------------- lift
+    t0 = time.perf_counter()
+    generated = make_lifter(spec.lifter).lift(edited, spec, original)
+    files.append(str(write_mesh(out / "generated.ply", generated.vertices, generated.faces,
+                                vertex_colors=generated.vertex_colors)))
+    stage("lift", t0, backend=spec.lifter.name, vertices=len(generated.vertices))
+
+    # ------------------------------------------------------------- align
+    t0 = time.perf_counter()
+    v_o, f_o = clean_mesh(original.vertices, original.faces)
+    v_e, f_e = clean_mesh(generated.vertices, generated.faces)
+    colors_e = _colors_on(generated, v_e)
+    # colours break the ties of symmetric bodies (a cube fits itself 24 ways)
+    alignment = align_similarity(v_e, f_e, v_o, f_o, seed=spec.seed, source_colors=colors_e,
+                                 target_colors=transfer_colors(v_o, original))
+    aligned = alignment.apply(v_e)
+    files.append(str(write_mesh(out / "aligned.ply", aligned, f_e)))
+    stage("align", t0, scale=alignment.scale, rms=alignment.rms, inliers=alignment.inlier_fraction,
+          matrix=alignment.matrix.tolist())
+
+    # ----------------------------------------------------------- extract
+    t0 = time.perf_counter()
+    extract_ops, boolean_op = _PLAN[spec.operation]
+    parts = [extract_region(aligned, f_e, v_o, f_o, operation=op) for op in extract_ops]
+    for op, part in zip(extract_ops, parts):
+        files.append(str(write_mesh(out / f"region_{op}.ply", part.vertices, part.faces)))
+    region = ((parts[0].vertices, parts[0].faces) if len(parts) == 1
+              else tuple((p.vertices, p.faces) for p in parts))
+    stage("extract", t0, pieces=[p.pieces for p in parts], volumes=[p.volume for p in parts])
+
+    # ------------------------------------------------------ fuse: geometry
+    t0 = time.perf_counter()
+    cfg = BlendConfig(progress=progress, seed=spec.seed, **_blend_options(spec, fast))
+    boolean, blend = fuse_geometry((v_o, f_o), region, (aligned, f_e), boolean_op, cfg)
+    geometry = save_geometry_outputs(out / "geometry", boolean, blend, (aligned, f_e), v_o,
+                                     views=2 if fast else 4)
+    stage("geometry", t0, **{k: geometry["fused"][k] for k in ("dihedral_seam_max", "step_max_rel", "watertight")},
+          boolean_dihedral_seam_max=geometry["boolean"]["dihedral_seam_max"])
+
+    # ------------------------------------------------------- fuse: texture
+    t0 = time.perf_counter()
+    colors = objects.TexturedMesh(aligned, f_e, vertex_colors=colors_e)
+    tex_cfg = HarmonizationConfig(progress=progress, seed=spec.seed, **_texture_options(spec, fast))
+    fused, texture_report = fuse_texture(blend.vertices, blend.faces, original, colors, out, tex_cfg,
+                                         texture_size=512 if fast else 1024, seed=spec.seed)
+    result.fused = fused
+    stage("texture", t0, **texture_report)
+
+    # ----------------------------------------------------------- pictures
+    t0 = time.perf_counter()
+    files.extend(_pictures(out, original, fused, boolean, blend, spec, spp))
+    stage("pictures", t0)
+
+
+def _colors_on(generated: objects.TexturedMesh, welded: np.ndarray) -> np.ndarray:
+    """The generated mesh's vertex colours carried onto its welded vertices (grey when it has none)."""
+    if generated.vertex_colors is None:
+        return np.full((len(welded), 3), 0.6, np.float32)
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(generated.vertices).query(welded)
+    return generated.vertex_colors[idx]
+
+
+def _blend_options(spec: EditSpec, fast: bool) -> dict:
+    opts = {"iterations": 150, "image_size": 64, "grid_resolution": 48, "views": 6} if fast else {}
+    opts.update({k: v for k, v in spec.fusion.get("geometry", {}).items()})
+    return opts
+
+
+def _texture_options(spec: EditSpec, fast: bool) -> dict:
+    opts = {"iterations": 300} if fast else {}
+    opts.update({k: v for k, v in spec.fusion.get("texture", {}).items()})
+    return opts
+
+
+def _pictures(out: Path, original, fused, boolean, blend, spec: EditSpec, spp: int) -> list[str]:
+    """Before/after renders, normal-map panels and a seam heat map from the reference view and a close-up."""
+    files = []
+    view = reference_view(spec.camera)
+    seam = boolean.seam_points
+    close = cameras.rig(seam, n_views=1, elevations=(40.0,), resolution=min(spec.camera.width, 512),
+                        axis=tuple(_seam_axis(blend)), fill=0.5)[0]
+    fused_meshes = [mitsuba_mesh(part, roughness=part.roughness, metallic=part.metallic) for part in fused]
+    for tag, v in (("reference", view), ("closeup", close)):
+        after = to_srgb(render_pbr(fused_meshes, v, spp=spp)["rgb"])
+        before = to_srgb(render_pbr(mitsuba_mesh(original), v, spp=spp)["rgb"])
+        files.append(str(write_image(out / f"before_{tag}.png", before)))
+        files.append(str(write_image(out / f"after_{tag}.png", after)))
+        n_b = render_mesh_pass(boolean.vertices, boolean.faces, v)
+        n_a = render_mesh_pass(blend.vertices, blend.faces, v)
+        panel = np.concatenate([normal_to_rgb(n_b["normal"], n_b["coverage"]),
+                                normal_to_rgb(n_a["normal"], n_a["coverage"])], axis=1)
+        files.append(str(write_image(out / f"normals_{tag}.png", panel)))
+        files.append(str(write_image(out / f"seam_heatmap_{tag}.png", seam_heatmap(blend.vertices, blend.faces, v))))
+    return files
+
+
+def _seam_axis(blend) -> np.ndarray:
+    from .mesh import vertex_normals
+
+    n = vertex_normals(blend.vertices, blend.faces)[blend.band_mask].sum(0)
+    return n / max(np.linalg.norm(n), 1e-12)
+
+
+def seam_heatmap(vertices: np.ndarray, faces: np.ndarray, view) -> np.ndarray:
+    """Per-face maximum dihedral angle (0° blue → 60°+ red) rendered from ``view``, over white."""
+    from .metrics import dihedral_angles
+
+    angles = dihedral_angles(vertices, faces)
+    per_vertex = np.zeros(len(vertices))
+    np.maximum.at(per_vertex, angles.edges[:, 0], angles.degrees)
+    np.maximum.at(per_vertex, angles.edges[:, 1], angles.degrees)
+    face_value = per_vertex[faces].max(axis=1) / 60.0
+    aov = render_mesh_pass(vertices, faces, view, face_mask=np.clip(face_value, 0, 1))
+    t = aov["mask"][..., 0]
+    cov = aov["coverage"][..., :1]
+    shade = np.clip(0.35 + 0.65 * np.abs(aov["normal"] @ view.direction)[..., None], 0, 1)
+    colour = np.stack([np.clip(2 * t, 0, 1), 1 - np.abs(2 * t - 1), np.clip(2 - 2 * t, 0, 1) * (t < 0.5) +
+                       (t >= 0.5) * 0.0], axis=-1) * shade
+    return colour * cov + (1 - cov)

@@ -1,0 +1,60 @@
+"""Texture fusion of the fused mesh: regions → initial colours → harmonisation → bake → GLB.
+
+M_t^pr keeps M_o's UVs and texels; M_t^new takes its initial colours (base
+colour, roughness, metallic) from the aligned generated mesh M_e, is
+harmonised against M_t^pr (:func:`cm_mitsuba.texture.harmonize_texture`) and
+baked into its own atlas.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .export import bake_new_region, export_glb, load_glb_back
+from .io import write_image, write_json
+from .objects import TexturedMesh
+from .texture import HarmonizationConfig, harmonize_texture
+from .texture_metrics import texture_report
+from .texture_regions import texture_regions, transfer_colors
+
+
+def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` area-uniform points on the faces, with their faces' unit normals."""
+    p = vertices[faces]
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(faces), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    points = (bary[:, :, None] * p[face]).sum(axis=1)
+    return points, cross[face] / np.maximum(area[face, None], 1e-30)
+
+
+def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
+                 reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
+                 texture_size: int = 1024, samples: int = 4000, seed: int = 0) -> tuple[list[TexturedMesh], dict]:
+    """Harmonise and bake M_t^new; write ``fused.glb`` and the atlas into ``out``.
+
+    Returns the GLB's parts read back (for rendering) and the texture metrics
+    before and after harmonisation.
+    """
+    out = Path(out)
+    regions = texture_regions(fused_vertices, fused_faces, original)
+    new_f = fused_faces[regions.new_faces]
+    pr_f = fused_faces[regions.preserved_faces]
+    new_points, new_normals = sample_faces(fused_vertices, new_f, samples, seed)
+    pr_points, _ = sample_faces(fused_vertices, pr_f, int(1.5 * samples), seed + 1)
+    new_colors = transfer_colors(new_points, reference, pbr=True)
+    pr_colors = transfer_colors(pr_points, original, pbr=True)
+    result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, config)
+    atlas = bake_new_region(fused_vertices, new_f, result.evaluate, texture_size=texture_size)
+    export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image)
+    write_image(out / "texture" / "new_base_color.png", atlas.image[..., :3])
+    report = texture_report(new_points, new_colors, result.colors, pr_points, pr_colors)
+    report.update(preserved_faces=len(regions.preserved_faces), new_faces=len(regions.new_faces),
+                  seconds_harmonise=result.seconds)
+    write_json(out / "texture" / "texture.json", report)
+    return list(load_glb_back(out / "fused.glb").values()), report
