@@ -33,7 +33,7 @@ import numpy as np
 from .io import atomic_path, write_image
 from .mesh import vertex_normals
 from .objects import TexturedMesh
-from .texture_regions import (GREY, TextureDataError, TextureRegions, _mesh_arrays, _textured, corner_uv,
+from .texture_regions import (GREY, TextureDataError, TextureRegions, _checked_mesh, _mesh_arrays, corner_uv,
                               transfer_colors)
 
 __all__ = ["BakedAtlas", "GLBExport", "bake_new_region", "export_glb", "load_glb_back", "render_glb",
@@ -372,9 +372,10 @@ def export_glb(path, fused_vertices, fused_faces, regions: TextureRegions, origi
     if path.suffix.lower() != ".glb":
         raise TextureDataError(f"export_glb writes binary glTF: give a .glb path, got {path.name}")
     if texture_format is not None and texture_format not in TEXTURE_FORMATS:
-        raise TextureDataError(f"texture_format must be one of {sorted(TEXTURE_FORMATS)} or None, got {texture_format!r}")
+        raise TextureDataError(f"texture_format must be one of {sorted(TEXTURE_FORMATS)} or None, "
+                               f"got {texture_format!r}")
     v, f = _mesh_arrays(fused_vertices, fused_faces, "fused mesh")
-    original = _textured(original, "original")
+    original = _checked_mesh(original, "original")
     if not isinstance(regions, TextureRegions) or regions.n_faces != len(f):
         raise TextureDataError("regions must be texture_regions() of these fused faces "
                                f"({len(f)} faces, got {regions!r})")

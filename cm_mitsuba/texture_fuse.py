@@ -7,6 +7,7 @@ baked into its own atlas.
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -42,19 +43,31 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     before and after harmonisation.
     """
     out = Path(out)
+    clock = [time.perf_counter()]
+
+    def lap() -> float:
+        clock.append(time.perf_counter())
+        return round(clock[-1] - clock[-2], 3)
+
     regions = texture_regions(fused_vertices, fused_faces, original)
+    if len(regions.preserved_faces) == 0 or len(regions.new_faces) == 0:
+        raise ValueError(f"fuse_texture: {regions!r}: texture fusion needs faces kept exactly from the original "
+                         "and new faces; pass the fused mesh as produced (vertex coordinates bit-identical)")
     new_f = fused_faces[regions.new_faces]
     pr_f = fused_faces[regions.preserved_faces]
     new_points, new_normals = sample_faces(fused_vertices, new_f, samples, seed)
     pr_points, _ = sample_faces(fused_vertices, pr_f, int(1.5 * samples), seed + 1)
     new_colors = transfer_colors(new_points, reference, pbr=True)
     pr_colors = transfer_colors(pr_points, original, pbr=True)
+    seconds = {"transfer": lap()}
     result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, config)
+    seconds["harmonise"] = lap()
     atlas = bake_new_region(fused_vertices, new_f, result.evaluate, texture_size=texture_size)
+    seconds["bake"] = lap()
     export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image)
+    seconds["export"] = lap()
     write_image(out / "texture" / "new_base_color.png", atlas.image[..., :3])
     report = texture_report(new_points, new_colors, result.colors, pr_points, pr_colors)
-    report.update(preserved_faces=len(regions.preserved_faces), new_faces=len(regions.new_faces),
-                  seconds_harmonise=result.seconds)
+    report.update(preserved_faces=len(regions.preserved_faces), new_faces=len(regions.new_faces), seconds=seconds)
     write_json(out / "texture" / "texture.json", report)
     return list(load_glb_back(out / "fused.glb").values()), report

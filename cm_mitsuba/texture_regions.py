@@ -55,7 +55,7 @@ def _mesh_arrays(vertices, faces, name: str) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _textured(mesh, name: str) -> TexturedMesh:
+def _checked_mesh(mesh, name: str) -> TexturedMesh:
     if not isinstance(mesh, TexturedMesh):
         raise TypeError(f"{name} must be a cm_mitsuba.objects.TexturedMesh (see io.load_mesh), "
                         f"got {type(mesh).__name__}")
@@ -226,7 +226,7 @@ def transfer_colors(points, source: TexturedMesh, pbr: bool = False, wrap: str =
     The colour is the source's texture at the barycentric blend of the closest face's corner
     UVs (bilinear), else its interpolated vertex colours, else constant :data:`GREY`.
     """
-    src = _textured(source, "source")
+    src = _checked_mesh(source, "source")
     p = _points(points)
     face, bary, _ = closest_surface_points(p, src.vertices, src.faces)
     if src.texture is not None:
