@@ -290,8 +290,12 @@ class BooleanResult:
 
 def _prepared(mesh, name: str, check_self_intersections: bool):
     """Cleaned, validated arrays of one input and its cleaned→caller vertex index map."""
-    v, f = _as_arrays(mesh, name)
-    v, f, kept = _clean(v, f)
+    raw_v, raw_f = _as_arrays(mesh, name)
+    v, f, kept = _clean(raw_v, raw_f)
+    if name != "original" and mesh_defects(v, f, False) and not mesh_defects(raw_v, raw_f, False):
+        # An edit operand may touch itself at a point (two sheets meeting): welding coincident
+        # vertices would pinch it into a non-manifold mesh, while as given it is a valid solid.
+        v, f, kept = raw_v, raw_f, np.arange(len(raw_v))
     validate_mesh(v, f, name, check_self_intersections)
     return v, f, kept
 
@@ -376,7 +380,8 @@ def _check_difference(face_source, bits, cutter: str) -> None:
 
 
 def boolean_merge(original, region, operation: str = "union", *,
-                  check_self_intersections: bool = True) -> BooleanResult:
+                  check_self_intersections: bool = True,
+                  check_region_self_intersections: bool | None = None) -> BooleanResult:
     """The merged mesh M_t of the original M_o and an edited region, with V_in and provenance.
 
     ========================= ================================================
@@ -389,6 +394,12 @@ def boolean_merge(original, region, operation: str = "union", *,
     operation                 ``'union'``, ``'difference'`` or ``'replace'``
     check_self_intersections  validate inputs for self-intersections too (the
                               slowest check; manifold3d assumes there are none)
+    check_region_self_intersections
+                              the same for the region / cut / new meshes only
+                              (default: as ``check_self_intersections``). Regions
+                              extracted from a generated mesh can carry a few
+                              touching slivers that manifold3d resolves; the
+                              fused output is validated instead
     ========================= ================================================
 
     Inputs are welded and cleaned (:func:`clean_mesh`) and validated; the arrays
@@ -398,6 +409,8 @@ def boolean_merge(original, region, operation: str = "union", *,
     """
     if operation not in OPERATIONS:
         raise BooleanMergeError(f"unknown operation {operation!r}; use one of {OPERATIONS}")
+    check_region = check_self_intersections if check_region_self_intersections is None \
+        else check_region_self_intersections
     v_o, f_o, kept_o = _prepared(original, "original", check_self_intersections)
     solid_o, id_o = _to_manifold(v_o, f_o, ORIGINAL)
     ids, inputs = {id_o: ORIGINAL}, {ORIGINAL: (v_o, kept_o)}
@@ -407,8 +420,8 @@ def boolean_merge(original, region, operation: str = "union", *,
                 and not isinstance(region[0], np.ndarray)):
             raise TypeError("replace takes region=(cut, new): two meshes, the solid to remove "
                             "from the original and the part to unite with the rest")
-        v_c, f_c, kept_c = _prepared(region[0], "cut", check_self_intersections)
-        v_n, f_n, kept_n = _prepared(region[1], "new", check_self_intersections)
+        v_c, f_c, kept_c = _prepared(region[0], "cut", check_region)
+        v_n, f_n, kept_n = _prepared(region[1], "new", check_region)
         solid_c, id_c = _to_manifold(v_c, f_c, CUT)
         solid_n, id_n = _to_manifold(v_n, f_n, REGION)
         ids.update({id_c: CUT, id_n: REGION})
@@ -418,7 +431,7 @@ def boolean_merge(original, region, operation: str = "union", *,
         _check_difference(fs, bits, "cut")
         merged = rest + solid_n
     else:
-        v_r, f_r, kept_r = _prepared(region, "region", check_self_intersections)
+        v_r, f_r, kept_r = _prepared(region, "region", check_region)
         solid_r, id_r = _to_manifold(v_r, f_r, REGION)
         ids[id_r] = REGION
         inputs[REGION] = (v_r, kept_r)
@@ -442,17 +455,60 @@ def boolean_merge(original, region, operation: str = "union", *,
     return BooleanResult(vertices, faces, face_source, vertex_source, source_index, seam, operation)
 
 
-def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
-    """The mesh with every edge split down to at most ``max_edge`` (midpoint subdivision; shape unchanged).
+def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float,
+                max_rounds: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh with edges longer than ``max_edge`` split at their midpoints until none is (shape unchanged).
 
     An edited-region mesh M_r often has long triangles (a cylinder's sides): the
     band around the seam then holds too few of its vertices to re-make. Its
     vertices need not survive bit for bit, so it is refined before the Boolean.
+    Every face next to a split edge is re-triangulated with it (1, 2 or 3 split
+    edges per face), so the result stays conforming: no T-junctions, still closed.
     """
-    import trimesh
-
     if not max_edge > 0:
         raise ValueError(f"refine_mesh needs max_edge > 0, got {max_edge}")
-    v, f = trimesh.remesh.subdivide_to_size(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
-                                            max_edge=float(max_edge), max_iter=20)
-    return np.asarray(v, np.float64), np.asarray(f, np.int64)
+    v = np.asarray(vertices, np.float64).copy()
+    f = np.asarray(faces, np.int64).copy()
+    for _ in range(int(max_rounds)):
+        corners = np.stack([f, np.roll(f, -1, axis=1)], axis=2)          # (F,3,2): edge k = (f[k], f[k+1])
+        keys = np.sort(corners, axis=2).reshape(-1, 2)
+        edges, inverse = np.unique(keys, axis=0, return_inverse=True)
+        length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+        long = length > max_edge
+        if not long.any():
+            break
+        mid = np.full(len(edges), -1)
+        mid[long] = len(v) + np.arange(long.sum())
+        v = np.concatenate([v, 0.5 * (v[edges[long, 0]] + v[edges[long, 1]])])
+        m = mid[inverse.reshape(-1, 3)]                                   # (F,3) midpoint of edge k or -1
+        f = np.concatenate([_split_faces(f, m, n) for n in range(4)])
+    return v, f
+
+
+def _split_faces(f: np.ndarray, m: np.ndarray, n_split: int) -> np.ndarray:
+    """Faces with ``n_split`` split edges re-triangulated (orientation kept)."""
+    sel = (m >= 0).sum(axis=1) == n_split
+    f, m = f[sel], m[sel]
+    if n_split == 0 or len(f) == 0:
+        return f
+    if n_split == 3:
+        a, b, c = f.T
+        ab, bc, ca = m.T
+        return np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    # rotate each face so that edge 0 is split (and, with two splits, edge 1 too)
+    out = []
+    for r in range(3):
+        fr, mr = np.roll(f, -r, axis=1), np.roll(m, -r, axis=1)
+        if n_split == 1:
+            ok = mr[:, 0] >= 0
+        else:
+            ok = (mr[:, 0] >= 0) & (mr[:, 1] >= 0)
+        a, b, c = fr[ok].T
+        ab, bc = mr[ok, 0], mr[ok, 1]
+        if n_split == 1:
+            out += [np.stack([a, ab, c], 1), np.stack([ab, b, c], 1)]
+        else:
+            out += [np.stack([a, ab, c], 1), np.stack([ab, b, bc], 1), np.stack([ab, bc, c], 1)]
+        f, m = fr[~ok], mr[~ok]
+        f, m = np.roll(f, r, axis=1), np.roll(m, r, axis=1)
+    return np.concatenate(out) if out else np.zeros((0, 3), np.int64)

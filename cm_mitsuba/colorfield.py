@@ -34,8 +34,10 @@ class _BoxField:
 
     def _unit(self, x: mi.Float, y: mi.Float, z: mi.Float) -> list[mi.Float]:
         # Clamped: points slightly outside the box (finite-difference offsets) read the border.
+        # Opaque box constants: as literals they would be compiled into every kernel, and each
+        # new region (a new box) would recompile them all (~20-30 s per edit).
         ext = self.bbox_max - self.bbox_min
-        return [dr.clip((v - float(o)) / float(e), 0.0, 1.0)
+        return [dr.clip((v - dr.opaque(mi.Float, float(o))) * dr.opaque(mi.Float, 1.0 / float(e)), 0.0, 1.0)
                 for v, o, e in zip((x, y, z), self.bbox_min, ext)]
 
     def eval_numpy(self, points: np.ndarray) -> np.ndarray:

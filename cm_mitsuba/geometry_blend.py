@@ -399,14 +399,17 @@ def _progress(cfg: BlendConfig):
 
 
 def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tuple[np.ndarray, np.ndarray],
-                  operation: str = "union", config: BlendConfig | None = None) -> tuple[BooleanResult, BlendResult]:
+                  operation: str = "union", config: BlendConfig | None = None,
+                  check_region: bool = True) -> tuple[BooleanResult, BlendResult]:
     """Boolean merge (region refined to M_o's resolution first), then Poisson geometry blending.
 
-    ``region`` is M_r, or ``(cut, new)`` for ``operation='replace'``.
+    ``region`` is M_r, or ``(cut, new)`` for ``operation='replace'``; ``check_region=False``
+    skips its self-intersection check (see :func:`~cm_mitsuba.boolean.boolean_merge`).
     """
     validate_mesh(*original, "original")  # before measuring it: empty or NaN meshes get a clear error
     edge = float(np.median(edge_lengths(*original)))
     parts = region if operation == "replace" else (region,)
     refined = tuple(refine_mesh(*part, max_edge=edge) for part in parts)
-    boolean = boolean_merge(original, refined if operation == "replace" else refined[0], operation)
+    boolean = boolean_merge(original, refined if operation == "replace" else refined[0], operation,
+                            check_region_self_intersections=check_region)
     return boolean, blend_geometry(boolean, *reference, config)

@@ -130,10 +130,11 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     # ------------------------------------------------------ fuse: geometry
     t0 = time.perf_counter()
     cfg = BlendConfig(progress=progress, seed=spec.seed, **_blend_options(spec, fast))
-    boolean, blend = fuse_geometry((v_o, f_o), region, (aligned, f_e), boolean_op, cfg)
+    boolean, blend = fuse_geometry((v_o, f_o), region, (aligned, f_e), boolean_op, cfg, check_region=False)
     geometry = save_geometry_outputs(out / "geometry", boolean, blend, (aligned, f_e), v_o,
                                      views=2 if fast else 4)
-    stage("geometry", t0, **{k: geometry["fused"][k] for k in ("dihedral_seam_max", "step_max_rel", "watertight")},
+    stage("geometry", t0, **{k: geometry["fused"][k] for k in ("dihedral_seam_max", "step_max_rel", "watertight",
+                                                             "self_intersecting_pairs")},
           boolean_dihedral_seam_max=geometry["boolean"]["dihedral_seam_max"])
 
     # ------------------------------------------------------- fuse: texture
@@ -141,7 +142,7 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     colors = objects.TexturedMesh(aligned, f_e, vertex_colors=colors_e)
     tex_cfg = HarmonizationConfig(progress=progress, seed=spec.seed, **_texture_options(spec, fast))
     fused, texture_report = fuse_texture(blend.vertices, blend.faces, original, colors, out, tex_cfg,
-                                         texture_size=512 if fast else 1024, seed=spec.seed)
+                                         texture_size=1024, seed=spec.seed)
     result.fused = fused
     stage("texture", t0, **texture_report)
 

@@ -345,6 +345,9 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
                 - smooth_interpolate(offs_m, p_new, c_new, spacing, tree=tree_new)).reshape(n, k_dirs, channels) / (2 * h)
     rms = float(np.sqrt(np.mean(np.square(grad_ori))))
     gamma = cfg.gamma_scale * (rms if rms > 0 else 1.0 / diag)
+    # Data-dependent constants enter the kernels as opaque values, not literals, so that a new
+    # edit reuses the compiled kernels instead of recompiling them.
+    h_op, inv_2h, gamma_op = (dr.opaque(mi.Float, x) for x in (h, 1.0 / (2 * h), gamma))
 
     # ------------------------------------------------------------- seam band
     dist, nearest = cKDTree(p_pr).query(p_new)
@@ -389,12 +392,12 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
             g_new, g_ori = [], []
             for k in range(k_dirs):
                 t = _take(dev_frames[k], idx)
-                plus = residual.eval(*[a + h * d for a, d in zip(p, t)])
-                minus = residual.eval(*[a - h * d for a, d in zip(p, t)])
+                plus = residual.eval(*[a + h_op * d for a, d in zip(p, t)])
+                minus = residual.eval(*[a - h_op * d for a, d in zip(p, t)])
                 g0 = _take(dev_g0[k], idx)
                 g_ori += g0
-                g_new += [g + (rp - rm) / (2 * h) for g, rp, rm in zip(g0, plus, minus)]
-            terms["grad"] = gradient_loss(g_new, g_ori, gamma)
+                g_new += [g + (rp - rm) * inv_2h for g, rp, rm in zip(g0, plus, minus)]
+            terms["grad"] = gradient_loss(g_new, g_ori, gamma_op)
         if use_boundary:
             bidx = rng.choice(len(band), min(cfg.boundary_batch, len(band)), replace=False)
             sel, bsel = _indices(band[bidx]), _indices(bidx)

@@ -1,0 +1,148 @@
+"""The whole edit, end to end: scenes, the CLI, real meshes and every bad-input path."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cm_mitsuba.align import AlignmentError
+from cm_mitsuba.backends import BackendError
+from cm_mitsuba.cli import main
+from cm_mitsuba.io import InputError, read_image
+from cm_mitsuba.pipeline import run_edit
+from cm_mitsuba.spec import Backend, Camera, EditSpec, SpecError, load_spec
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+FAST = dict(fast=True, progress=False)
+
+
+def _small(spec: EditSpec, size: int = 96) -> EditSpec:
+    spec.camera = Camera(spec.camera.origin, spec.camera.target, spec.camera.up, spec.camera.fov, size, size)
+    return spec
+
+
+@pytest.mark.parametrize("name", ["insert", "delete", "replace", "drag"])
+def test_scene_runs_end_to_end(name, tmp_path):
+    import mitsuba as mi
+    import trimesh
+
+    mi.load_file(str(SCENES / name / "scene.xml"), spp=1, res=16)  # the scene itself stays loadable
+    before = {p: p.read_bytes() for p in (SCENES / "assets").iterdir()}
+    result = run_edit(load_spec(SCENES / name / "edit.json"), tmp_path, **FAST)
+    stages = result.report["stages"]
+    assert list(stages) == ["render", "edit", "lift", "align", "extract", "geometry", "texture", "pictures"]
+    assert stages["geometry"]["watertight"] and stages["geometry"]["self_intersecting_pairs"] == 0
+    assert stages["geometry"]["dihedral_seam_max"] < stages["geometry"]["boolean_dihedral_seam_max"]
+    glb = trimesh.load(tmp_path / "fused.glb", force="scene")
+    assert {"preserved", "new"} <= set(glb.geometry)
+    edited, reference = read_image(tmp_path / "edited.png"), read_image(tmp_path / "reference.png")
+    assert edited.shape == reference.shape and np.abs(edited - reference).mean() > 1e-3
+    for png in ("after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png"):
+        assert read_image(tmp_path / png).std() > 0.01
+    assert {p: p.read_bytes() for p in (SCENES / "assets").iterdir()} == before  # inputs untouched
+
+
+def test_cli_edit_json_and_exit_codes(tmp_path, capsys):
+    spec = json.loads((SCENES / "insert" / "edit.json").read_text())
+    spec.update(mesh=str(SCENES / "assets" / "cube.obj"), scene="", camera={"width": 64, "height": 64})
+    path = tmp_path / "edit.json"
+    path.write_text(json.dumps(spec))
+    assert main(["edit", str(path), "--out", str(tmp_path / "out"), "--fast", "--quiet", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["stages"]["texture"]["seam_de2000_median_after"] < report["stages"]["texture"]["seam_de2000_median_before"]
+    assert main(["edit", str(tmp_path / "missing.json")]) == 2
+    assert "edit spec not found" in capsys.readouterr().err
+
+
+def _spec(mesh: str, **kw) -> EditSpec:
+    return EditSpec(mesh=mesh, camera=Camera(width=64, height=64), **kw)
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_unsupported_format_and_faceless_mesh(tmp_path):
+    with pytest.raises(InputError, match="unsupported mesh format"):
+        run_edit(_spec(str(_write(tmp_path, "m.fbx", "x"))), tmp_path / "o1", **FAST)
+    cloud = _write(tmp_path, "cloud.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n"
+                   "property float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    with pytest.raises(InputError, match="no faces|no triangle mesh"):
+        run_edit(_spec(str(cloud)), tmp_path / "o2", **FAST)
+
+
+def test_bad_spec_fields():
+    with pytest.raises(SpecError, match="operation"):
+        EditSpec(mesh="builtin:cube", operation="explode")
+    with pytest.raises(SpecError, match="arrow"):
+        EditSpec(mesh="builtin:cube", operation="drag")
+
+
+def test_edited_image_of_the_wrong_size_keeps_earlier_outputs(tmp_path):
+    from cm_mitsuba.io import write_image
+
+    wrong = write_image(tmp_path / "edited.png", np.zeros((40, 50, 3)))
+    spec = _spec("builtin:cube", editor=Backend("files", {"image": str(wrong)}))
+    with pytest.raises(InputError, match="40|50"):
+        run_edit(spec, tmp_path / "out", **FAST)
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert "render" in report["stages"] and "InputError" in report["failed"]["error"]
+    assert (tmp_path / "out" / "reference.png").is_file()
+
+
+def test_generated_mesh_that_does_not_overlap(tmp_path):
+    import trimesh
+
+    torus = trimesh.creation.torus(1.0, 0.3)
+    path = tmp_path / "torus.ply"
+    torus.export(path)
+    spec = _spec("builtin:cube", lifter=Backend("files", {"mesh": str(path)}))
+    with pytest.raises(AlignmentError, match="does not overlap"):
+        run_edit(spec, tmp_path / "out", **FAST)
+    assert (tmp_path / "out" / "generated.ply").is_file()  # what was computed before is kept
+
+
+def test_failing_and_slow_backend_commands(tmp_path):
+    import sys
+
+    fail = _write(tmp_path, "fail.py", "import sys; sys.stderr.write('model exploded\\n'); sys.exit(3)")
+    slow = _write(tmp_path, "slow.py", "import time; time.sleep(30)")
+    cmd = lambda script, **o: Backend("command", {"command": f"{sys.executable} {script} {{input}} {{output}}", **o})  # noqa: E731
+    with pytest.raises(BackendError, match="model exploded"):
+        run_edit(_spec("builtin:cube", editor=cmd(fail)), tmp_path / "o1", **FAST)
+    with pytest.raises(BackendError, match="(?i)time"):
+        run_edit(_spec("builtin:cube", editor=cmd(slow, timeout=1)), tmp_path / "o2", **FAST)
+
+
+def test_unreachable_service(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a local port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    spec = _spec("builtin:cube", lifter=Backend("meshy", {"api_key": "test", "base_url": f"http://127.0.0.1:{port}",
+                                                         "timeout": 5}))
+    with pytest.raises(BackendError, match="(?i)reach"):
+        run_edit(spec, tmp_path / "out", **FAST)
+
+
+@pytest.mark.parametrize("folder, name", [("spot", "spot_triangulated.obj"), ("bob", "bob_tri.obj"),
+                                          ("od_fish", "fish.obj")])
+def test_cli_edit_on_real_meshes(shared_meshes, folder, name, tmp_path):
+    src = shared_meshes / folder
+    work = tmp_path / folder
+    shutil.copytree(src, work)  # the shared folder is read-only; inputs must stay untouched anyway
+    before = {p.name: p.read_bytes() for p in work.iterdir()}
+    spec = {"mesh": str(work / name), "operation": "insert", "camera": {"width": 64, "height": 64,
+            "origin": [2.5, 1.5, 2.5]}, "fusion": {"kind": "cylinder", "size": 0.12}}
+    path = tmp_path / "edit.json"
+    path.write_text(json.dumps(spec))
+    assert main(["edit", str(path), "--out", str(tmp_path / "out"), "--fast", "--quiet"]) == 0
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["stages"]["geometry"]["watertight"]
+    assert {p.name: p.read_bytes() for p in work.iterdir()} == before
