@@ -29,6 +29,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from .mesh import checked_arrays
+
 
 class AlignmentError(ValueError):
     """Bad input to the alignment, or an alignment that leaves the meshes apart."""
@@ -87,22 +89,7 @@ class Alignment:
 
 def _checked_mesh(vertices, faces, name: str) -> tuple[np.ndarray, np.ndarray]:
     """float64/int64 copies of a triangle mesh with a positive surface area, or AlignmentError."""
-    try:
-        v = np.array(vertices, dtype=np.float64)
-        f_raw = np.asarray(faces)
-    except (TypeError, ValueError) as exc:
-        raise AlignmentError(f"{name}: vertices must be a numeric (V,3) array ({exc})") from None
-    if v.ndim != 2 or v.shape[1] != 3 or f_raw.ndim != 2 or f_raw.shape[1] != 3:
-        raise AlignmentError(f"{name}: need vertices (V,3) and faces (F,3), got {v.shape} and {f_raw.shape}")
-    if len(v) == 0 or len(f_raw) == 0:
-        raise AlignmentError(f"{name}: the mesh is empty; pass a triangle mesh with faces")
-    if not np.issubdtype(f_raw.dtype, np.integer):
-        raise AlignmentError(f"{name}: faces must be integer indices, got dtype {f_raw.dtype}")
-    f = f_raw.astype(np.int64)
-    if f.min() < 0 or f.max() >= len(v):
-        raise AlignmentError(f"{name}: face indices out of range [0, {len(v)})")
-    if not np.isfinite(v[np.unique(f)]).all():
-        raise AlignmentError(f"{name}: vertices contain NaN or inf; clean the mesh first")
+    v, f = checked_arrays(vertices, faces, name, AlignmentError)
     if _face_areas(v, f).sum() <= 0:
         raise AlignmentError(f"{name}: every face is degenerate (zero surface area)")
     return v, f

@@ -1,22 +1,26 @@
-"""Triangle meshes as arrays, and their conversion to Mitsuba meshes."""
+"""Triangle meshes as arrays: checks, normals, and conversion to Mitsuba meshes.
+
+Mitsuba is imported only inside :func:`to_mitsuba`, so the array helpers serve
+the pure-numpy stages too.
+"""
 from __future__ import annotations
 
 import numpy as np
-import drjit as dr
-import mitsuba as mi
 
 
 def to_mitsuba(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh",
                vertex_normals: np.ndarray | None = None, uv: np.ndarray | None = None,
                vertex_attributes: dict[str, np.ndarray] | None = None,
                face_attributes: dict[str, np.ndarray] | None = None,
-               bsdf: mi.BSDF | None = None) -> mi.Mesh:
+               bsdf=None):
     """A Mitsuba mesh holding ``vertices`` (V,3), ``faces`` (F,3) and optional data.
 
     Attributes are per-vertex (V,k) or per-face (F,k) arrays, stored as
     ``vertex_<name>`` / ``face_<name>`` so ``mesh_attribute`` textures and
     ``Mesh.eval_attribute`` can read them.
     """
+    import mitsuba as mi
+
     v = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3)
     f = np.ascontiguousarray(faces, dtype=np.uint32).reshape(-1, 3)
     props = mi.Properties()
@@ -48,3 +52,28 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     for k in range(3):
         np.add.at(n, f[:, k], fn)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def checked_arrays(vertices, faces, name: str, error: type[Exception] = ValueError) -> tuple[np.ndarray, np.ndarray]:
+    """float64 / int64 copies of a non-empty triangle mesh with finite vertices and faces in range.
+
+    Raises ``error`` (the caller's error class) with a message naming ``name``
+    and the fix; the inputs are never modified.
+    """
+    try:
+        v = np.array(vertices, dtype=np.float64)
+        f_raw = np.asarray(faces)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{name}: vertices must be a numeric (V,3) array ({exc})") from None
+    if v.ndim != 2 or v.shape[1] != 3 or f_raw.ndim != 2 or f_raw.shape[1] != 3:
+        raise error(f"{name}: need vertices (V,3) and faces (F,3), got {v.shape} and {f_raw.shape}")
+    if len(v) == 0 or len(f_raw) == 0:
+        raise error(f"{name}: the mesh is empty; pass a triangle mesh with faces")
+    if not np.issubdtype(f_raw.dtype, np.integer):
+        raise error(f"{name}: faces must be integer indices, got dtype {f_raw.dtype}")
+    f = f_raw.astype(np.int64)
+    if f.min() < 0 or f.max() >= len(v):
+        raise error(f"{name}: face indices out of range [0, {len(v)})")
+    if not np.isfinite(v[np.unique(f)]).all():
+        raise error(f"{name}: vertices contain NaN or inf; clean the mesh first")
+    return v, f

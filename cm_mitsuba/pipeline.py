@@ -149,6 +149,7 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     # ----------------------------------------------------------- pictures
     t0 = time.perf_counter()
     files.extend(_pictures(out, original, fused, boolean, blend, spec, spp))
+    files.append(str(write_summary(out)))
     stage("pictures", t0)
 
 
@@ -219,3 +220,24 @@ def seam_heatmap(vertices: np.ndarray, faces: np.ndarray, view) -> np.ndarray:
     colour = np.stack([np.clip(2 * t, 0, 1), 1 - np.abs(2 * t - 1), np.clip(2 - 2 * t, 0, 1) * (t < 0.5) +
                        (t >= 0.5) * 0.0], axis=-1) * shade
     return colour * cov + (1 - cov)
+
+
+def write_summary(out: Path) -> Path:
+    """summary.png: reference | edited | fused (reference view), then the close-up before | after |
+    normals (Boolean, blended) | seam heat map, each row scaled to one height."""
+    from .io import read_image
+
+    def row(names: list[str], height: int) -> np.ndarray:
+        images = []
+        for name in names:
+            img = read_image(out / name)[..., :3]
+            step = max(1, int(round(img.shape[0] / height)))
+            images.append(img[::step, ::step])
+        h = min(i.shape[0] for i in images)
+        return np.concatenate([i[:h] for i in images], axis=1)
+
+    top = row(["reference.png", "edited.png", "after_reference.png"], 256)
+    bottom = row(["before_closeup.png", "after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png"], 192)
+    width = max(top.shape[1], bottom.shape[1])
+    pad = lambda a: np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0)), constant_values=1.0)  # noqa: E731
+    return write_image(out / "summary.png", np.concatenate([pad(top), pad(bottom)], axis=0))

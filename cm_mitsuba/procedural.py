@@ -27,6 +27,7 @@ from scipy.sparse import csgraph
 from skimage import measure
 
 from . import objects
+from .mesh import checked_arrays, vertex_normals
 
 Mesh = tuple[np.ndarray, np.ndarray]
 
@@ -51,22 +52,7 @@ def check_closed_mesh(vertices, faces, name: str = "mesh") -> Mesh:
     Inward-oriented meshes are flipped (outward normals, positive volume); anything else
     that is wrong raises :class:`ProceduralError` naming the problem and the fix.
     """
-    try:
-        v = np.array(vertices, dtype=np.float64)
-        f_raw = np.asarray(faces)
-    except (TypeError, ValueError) as exc:
-        raise ProceduralError(f"{name}: vertices must be a numeric (V,3) array ({exc})") from None
-    if v.ndim != 2 or v.shape[1] != 3 or f_raw.ndim != 2 or f_raw.shape[1] != 3:
-        raise ProceduralError(f"{name}: need vertices (V,3) and faces (F,3), got {v.shape} and {f_raw.shape}")
-    if len(v) == 0 or len(f_raw) == 0:
-        raise ProceduralError(f"{name}: the mesh is empty; pass a closed triangle mesh")
-    if not np.issubdtype(f_raw.dtype, np.integer):
-        raise ProceduralError(f"{name}: faces must be integer indices, got dtype {f_raw.dtype}")
-    f = f_raw.astype(np.int64)
-    if not np.isfinite(v).all():
-        raise ProceduralError(f"{name}: vertices contain NaN or inf; clean the mesh first")
-    if f.min() < 0 or f.max() >= len(v):
-        raise ProceduralError(f"{name}: face indices out of range [0, {len(v)})")
+    v, f = checked_arrays(vertices, faces, name, ProceduralError)
     if (f[:, 0] == f[:, 1]).any() or (f[:, 1] == f[:, 2]).any() or (f[:, 0] == f[:, 2]).any():
         raise ProceduralError(f"{name}: degenerate faces repeat a vertex; remove them (trimesh process=True)")
     directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
@@ -95,15 +81,6 @@ def mesh_signed_distance(vertices: np.ndarray, faces: np.ndarray, points: np.nda
         return np.zeros(0)
     return igl.signed_distance(np.ascontiguousarray(points, np.float64), vertices, faces,
                                igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)[0]
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals."""
-    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
 def _volume_centroid(v: np.ndarray, f: np.ndarray) -> np.ndarray:

@@ -1,9 +1,9 @@
 """Texture fusion of the fused mesh: regions → initial colours → harmonisation → bake → GLB.
 
 M_t^pr keeps M_o's UVs and texels; M_t^new takes its initial colours (base
-colour, roughness, metallic) from the aligned generated mesh M_e, is
-harmonised against M_t^pr (:func:`cm_mitsuba.texture.harmonize_texture`) and
-baked into its own atlas.
+colour, roughness, metallic) from the aligned generated mesh M_e — and from M_o
+where the new surface still lies on M_o's — is harmonised against M_t^pr
+(:func:`cm_mitsuba.texture.harmonize_texture`) and baked into its own atlas.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from .io import write_image, write_json
 from .objects import TexturedMesh
 from .texture import HarmonizationConfig, harmonize_texture
 from .texture_metrics import texture_report
-from .texture_regions import texture_regions, transfer_colors
+from .texture_regions import closest_surface_points, texture_regions, transfer_colors
 
 
 def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -36,7 +36,8 @@ def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int)
 
 def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
                  reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
-                 texture_size: int = 1024, samples: int = 4000, seed: int = 0) -> tuple[list[TexturedMesh], dict]:
+                 texture_size: int = 1024, samples: int = 4000, seed: int = 0,
+                 blend: float = 0.01) -> tuple[list[TexturedMesh], dict]:
     """Harmonise and bake M_t^new; write ``fused.glb`` and the atlas into ``out``.
 
     Returns the GLB's parts read back (for rendering) and the texture metrics
@@ -57,12 +58,25 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     pr_f = fused_faces[regions.preserved_faces]
     new_points, new_normals = sample_faces(fused_vertices, new_f, samples, seed)
     pr_points, _ = sample_faces(fused_vertices, pr_f, int(1.5 * samples), seed + 1)
-    new_colors = transfer_colors(new_points, reference, pbr=True)
+    diag = float(np.linalg.norm(fused_vertices.max(0) - fused_vertices.min(0)))
+
+    def initial(points: np.ndarray) -> np.ndarray:
+        # New surface that still lies on M_o (the re-made band away from the fillet) keeps M_o's
+        # texture; it fades into M_e's colours over `blend` of distance from M_o's surface.
+        _, _, d2 = closest_surface_points(points, original.vertices, original.faces)
+        w = np.clip(np.sqrt(d2) / (blend * diag), 0.0, 1.0)[:, None]
+        return ((1 - w) * transfer_colors(points, original, pbr=True)
+                + w * transfer_colors(points, reference, pbr=True)).astype(np.float32)
+
+    new_colors = initial(new_points)
     pr_colors = transfer_colors(pr_points, original, pbr=True)
     seconds = {"transfer": lap()}
     result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, config)
     seconds["harmonise"] = lap()
-    atlas = bake_new_region(fused_vertices, new_f, result.evaluate, texture_size=texture_size)
+    # Baked per texel from the full-detail initial colours plus the harmonising residual field
+    # (the samples alone would blur texture detail finer than their spacing).
+    field = lambda p: np.clip(initial(p) + result.residual.eval_numpy(p), 0.0, 1.0)  # noqa: E731
+    atlas = bake_new_region(fused_vertices, new_f, field, texture_size=texture_size)
     seconds["bake"] = lap()
     export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image)
     seconds["export"] = lap()
