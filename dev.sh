@@ -28,6 +28,6 @@ cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
   demo) ensure_venv; exec "$VENV/bin/cm-mitsuba" demo "$@" ;;
-  test) ensure_venv; exec "$VENV/bin/python" -m pytest -q "$@" ;;
+  test) ensure_venv; exec "$VENV/bin/python" -m pytest -q -n 2 --dist loadfile "$@" ;;
   *) echo "usage: bash dev.sh {demo|test} [args]" >&2; exit 2 ;;
 esac

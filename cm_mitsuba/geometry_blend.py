@@ -23,7 +23,8 @@ import drjit as dr
 import mitsuba as mi
 from scipy.spatial import cKDTree
 
-from .boolean import ORIGINAL, BooleanResult, boolean_merge, refine_mesh, validate_mesh
+from .boolean import (ORIGINAL, BooleanResult, boolean_merge, refine_mesh, self_intersecting_face_pairs,
+                      validate_mesh)
 from .cameras import View, rig
 from .mesh import vertex_normals
 from .poisson import poisson_blend
@@ -243,29 +244,30 @@ def folded_faces(vertices: np.ndarray, faces: np.ndarray, grad, min_cos: float =
 
 
 def untangle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, sdf, grad, rounds: int = 20) -> np.ndarray:
-    """Move free vertices of folded faces to their 1-ring centroid, re-projected, until no fold is left.
+    """Move free vertices of folded or self-intersecting faces to their 1-ring centroid, re-projected.
 
     Tangential relaxation next to the frozen ring can push a vertex past its
-    neighbours while it stays on the level set; the surface is then folded
-    although every vertex lies on it.
+    neighbours while it stays on the level set: the surface is then folded
+    although every vertex lies on it (or two sheets of the band cross).
     """
     v = vertices.copy()
     band_faces = np.flatnonzero(free[faces].any(axis=1))
     f = faces[band_faces]
-    for _ in range(rounds):
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    count = np.bincount(edges[:, 0], minlength=len(v)).astype(np.float64)
+    for k in range(rounds):
         bad = folded_faces(v, f, grad)
         if not bad.any():
-            break
+            pairs = self_intersecting_face_pairs(v, f)
+            if len(pairs) == 0:
+                break
+            bad[pairs.ravel()] = True
         moving = np.unique(f[bad].ravel())
         moving = moving[free[moving]]
         if len(moving) == 0:
             break
-        # 1-ring centroids from the band's edges
-        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
         total = np.zeros_like(v)
-        count = np.zeros(len(v))
         np.add.at(total, edges[:, 0], v[edges[:, 1]])
-        np.add.at(count, edges[:, 0], 1.0)
         v[moving] = project_to_sdf(total[moving] / count[moving, None], sdf, grad, steps=4)
     return v
 

@@ -65,17 +65,19 @@ def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendR
 
 def write_loss_curve(path: Path, losses: list[float]) -> Path:
     """L_geo per iteration, log scale, with a running median."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A bare Figure on the Agg canvas: pyplot (and the user's backend, e.g. a notebook's inline
+    # one) stays untouched.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     from .io import atomic_path
 
     y = np.asarray(losses)
     k = max(1, len(y) // 50)
     smooth = np.array([np.median(y[max(0, i - k):i + k + 1]) for i in range(len(y))])
-    fig, ax = plt.subplots(figsize=(5, 3), dpi=100)
+    fig = Figure(figsize=(5, 3), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     ax.semilogy(y, color="0.75", lw=0.8, label="L_geo")
     ax.semilogy(smooth, color="C0", lw=1.5, label="running median")
     ax.set_xlabel("iteration")
@@ -83,5 +85,4 @@ def write_loss_curve(path: Path, losses: list[float]) -> Path:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
-    plt.close(fig)
     return path

@@ -142,7 +142,8 @@ def _ray_hits(v: np.ndarray, f: np.ndarray, origin: np.ndarray, d: np.ndarray):
 def surface_point(vertices, faces, direction=None, seed: int = 0) -> SurfacePoint:
     """The outermost point where a ray from the volume centroid along ``direction`` leaves the mesh.
 
-    ``direction=None`` draws a uniformly random direction from ``seed`` (retrying when the
+    When that ray misses (the centroid lies outside the body), the extreme vertex along
+    ``direction`` is used. ``direction=None`` draws a uniformly random direction from ``seed`` (retrying when the
     ray misses).  The normal is the barycentric blend of area-weighted vertex normals.
     """
     v, f = check_closed_mesh(vertices, faces)
@@ -162,6 +163,12 @@ def surface_point(vertices, faces, direction=None, seed: int = 0) -> SurfacePoin
             n = n if n @ fn > 0 else fn
             return SurfacePoint(origin + t[k] * d, n / np.linalg.norm(n))
         if direction is not None:
+            # The centroid can lie outside the body (a torus, Bob): take the surface's extreme
+            # vertex along the direction instead, where the normal faces that way.
+            vn = vertex_normals(v, f)
+            k = int(np.argmax((v - origin) @ d))
+            if vn[k] @ d > 0:
+                return SurfacePoint(v[k].copy(), vn[k] / np.linalg.norm(vn[k]))
             break
     raise ProceduralError(f"the ray from the centroid along {direction} misses the mesh; pick another direction")
 

@@ -82,6 +82,6 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     seconds["export"] = lap()
     write_image(out / "texture" / "new_base_color.png", atlas.image[..., :3])
     report = texture_report(new_points, new_colors, result.colors, pr_points, pr_colors)
-    report.update(preserved_faces=len(regions.preserved_faces), new_faces=len(regions.new_faces), seconds=seconds)
+    report.update(preserved_faces=len(regions.preserved_faces), new_faces=len(regions.new_faces), timings=seconds)
     write_json(out / "texture" / "texture.json", report)
     return list(load_glb_back(out / "fused.glb").values()), report
