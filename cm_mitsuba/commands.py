@@ -51,6 +51,7 @@ def render(args: argparse.Namespace) -> dict:
 
 
 def metrics(args: argparse.Namespace) -> dict:
+    """Geometry seam metrics; for a fused GLB (parts 'preserved' and 'new') the texture seam metrics too."""
     from .metrics import seam_metrics
 
     result, reference = load_mesh(args.result), load_mesh(args.reference)
@@ -60,13 +61,42 @@ def metrics(args: argparse.Namespace) -> dict:
         if band.shape != (len(result.vertices),):
             raise InputError(f"--band mask has {band.shape} entries; the result has {len(result.vertices)} vertices")
     boolean = load_mesh(args.boolean).vertices if args.boolean else None
-    original = load_mesh(args.original).vertices if args.original else None
+    original = load_mesh(args.original) if args.original else None
     report = seam_metrics(result.vertices, result.faces, band, reference.vertices, reference.faces,
-                          boolean_vertices=boolean, original_vertices=original, seed=args.seed)
+                          boolean_vertices=boolean, original_vertices=None if original is None else original.vertices,
+                          seed=args.seed)
+    if Path(args.result).suffix.lower() == ".glb":
+        report.update(glb_texture_metrics(args.result, original, args.seed))
     if not args.json:
         for key, value in report.items():
             print(f"{key:36s} {value}")
     return report
+
+
+def glb_texture_metrics(path, original: objects.TexturedMesh | None = None, seed: int = 0) -> dict:
+    """Texture seam metrics of a fused GLB: ΔE2000 across the seam, colour-distribution distance,
+    and (given the original) whether the preserved texels are bit-identical to it."""
+    from .export import load_glb_back
+    from .texture_fuse import sample_faces
+    from .texture_metrics import distribution_distance, seam_delta_e
+    from .texture_regions import transfer_colors
+
+    parts = load_glb_back(path)
+    if not {"preserved", "new"} <= set(parts):
+        return {}
+    points, colors = {}, {}
+    for name in ("preserved", "new"):
+        part = parts[name]
+        points[name], _ = sample_faces(part.vertices, part.faces, 6000, seed)
+        colors[name] = transfer_colors(points[name], part)
+    seam = seam_delta_e(points["new"], colors["new"], points["preserved"], colors["preserved"])
+    out = {"texture_seam_de2000_median": seam["median"], "texture_seam_de2000_p95": seam["p95"],
+           "texture_distribution_distance": distribution_distance(colors["new"], colors["preserved"])}
+    if original is not None and original.texture is not None and parts["preserved"].texture is not None:
+        same = np.round(original.texture * 255).astype(np.uint8)
+        out["preserved_texels_identical"] = bool(np.array_equal(
+            same, np.round(parts["preserved"].texture * 255).astype(np.uint8)))
+    return out
 
 
 def edit(args: argparse.Namespace) -> dict:

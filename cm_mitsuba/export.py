@@ -72,6 +72,10 @@ class BakedAtlas:
                 f"chart_texels={int(self.chart_mask.sum())}, filled={int(self.filled.sum())})")
 
 
+class AtlasTooSmallError(TextureDataError):
+    """The new region's charts do not fit the requested atlas size."""
+
+
 def _xatlas_charts(v: np.ndarray, f: np.ndarray, size: int, padding: int) -> tuple[np.ndarray, int]:
     """Per-corner texel coordinates (F,3,2) (x right, y = image row) of an xatlas atlas within size²."""
     import xatlas
@@ -91,8 +95,8 @@ def _xatlas_charts(v: np.ndarray, f: np.ndarray, size: int, padding: int) -> tup
         # xatlas treats the resolution as a target and may overshoot it: ask for less.
         request = max(8, int(request * size / extent) - 1)
     else:
-        raise TextureDataError(f"xatlas could not fit the charts into {size}² texels with padding {padding}; "
-                               "raise texture_size or lower padding")
+        raise AtlasTooSmallError(f"xatlas could not fit the charts into {size}² texels with padding {padding}; "
+                                 "raise texture_size or lower padding")
     vmapping, indices, uvs = atlas[0]
     indices = np.asarray(indices, np.int64).reshape(-1, 3)
     if not np.array_equal(np.asarray(vmapping, np.int64)[indices], f):

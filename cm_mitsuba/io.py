@@ -130,6 +130,8 @@ def load_mesh(path: str | os.PathLike):
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"unsupported mesh format {path.suffix!r} for {path.name}: "
                          f"use one of {', '.join(MESH_SUFFIXES)}")
+    if path.suffix.lower() == ".obj":
+        _check_obj_textures(path)
     try:
         loaded = trimesh.load(str(path), process=False, maintain_order=True)
     except Exception as exc:  # trimesh raises many types for unreadable files
@@ -218,16 +220,65 @@ def _ply_float_colors(mesh) -> np.ndarray | None:
 
 def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
                vertex_colors: np.ndarray | None = None) -> Path:
-    """Write a plain triangle mesh (PLY, OBJ, GLB, STL, OFF) atomically, vertices exactly as given."""
-    import trimesh
+    """Write a plain triangle mesh atomically.
 
+    PLY is binary with float64 positions and OBJ prints 17 significant digits, so
+    both read back bit for bit (preserved vertices stay checkable); GLB, STL and
+    OFF go through trimesh (glTF stores float32 by specification).
+    """
     path = Path(path)
-    if path.suffix.lower() not in MESH_SUFFIXES:
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
         raise InputError(f"cannot write mesh format {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}")
-    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
-    if vertex_colors is not None:
-        mesh.visual.vertex_colors = np.round(np.clip(vertex_colors, 0, 1) * 255).astype(np.uint8)
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    rgb = None if vertex_colors is None else np.round(np.clip(vertex_colors, 0, 1) * 255).astype(np.uint8)
     with atomic_path(path) as tmp:
-        data = mesh.export(file_type=path.suffix.lower().lstrip("."))
-        tmp.write_bytes(data if isinstance(data, bytes) else data.encode())
+        if suffix == ".ply":
+            tmp.write_bytes(_ply_bytes(v, f, rgb))
+        elif suffix == ".obj":
+            lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()]
+            lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f.tolist()]
+            tmp.write_text("\n".join(lines) + "\n")
+        else:
+            import trimesh
+
+            mesh = trimesh.Trimesh(v, f, process=False)
+            if rgb is not None:
+                mesh.visual.vertex_colors = rgb
+            tmp.write_bytes(mesh.export(file_type=suffix.lstrip(".")))
     return path
+
+
+def _ply_bytes(v: np.ndarray, f: np.ndarray, rgb: np.ndarray | None) -> bytes:
+    props = "property double x\nproperty double y\nproperty double z\n"
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    if rgb is not None:
+        props += "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n{props}"
+              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+    verts = np.zeros(len(v), dtype=fields)
+    verts["x"], verts["y"], verts["z"] = v.T
+    if rgb is not None:
+        verts["red"], verts["green"], verts["blue"] = rgb.T
+    tris = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", 3)])
+    tris["n"], tris["i"] = 3, f
+    return header.encode() + verts.tobytes() + tris.tobytes()
+
+def _check_obj_textures(path: Path) -> None:
+    """Every texture an OBJ's MTL files name must exist (trimesh would drop it silently)."""
+    with open(path, "r", errors="replace") as fh:
+        libraries = [line.split(None, 1)[1].strip() for line in fh if line.startswith("mtllib ")]
+    for name in libraries:
+        mtl = path.parent / name
+        if not mtl.is_file():
+            raise InputError(f"{path.name} names material library {name!r}, which is not at {mtl}; "
+                             "put the .mtl next to the .obj or remove the mtllib line")
+        for line in mtl.read_text(errors="replace").splitlines():
+            parts = line.split()
+            if parts and parts[0].startswith("map_") and len(parts) > 1:
+                texture = mtl.parent / parts[-1]
+                if not texture.is_file():
+                    raise InputError(f"texture {parts[-1]!r} named by {mtl.name} ({parts[0]}) is missing at "
+                                     f"{texture}; put the image there or fix the path in the .mtl")

@@ -38,3 +38,23 @@ def test_read_errors_are_clear(tmp_path):
     bad.write_bytes(b"not a png")
     with pytest.raises(InputError, match="cannot"):
         read_image(bad)
+
+
+def test_obj_with_a_missing_texture_is_refused_clearly(tmp_path):
+    from cm_mitsuba.io import load_mesh
+
+    (tmp_path / "m.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd gone.png\n")
+    (tmp_path / "m.obj").write_text("mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+                                    "usemtl m\nf 1/1 2/2 3/3\n")
+    with pytest.raises(InputError, match="gone.png.*missing"):
+        load_mesh(tmp_path / "m.obj")
+
+
+def test_mesh_round_trip_is_bit_exact(tmp_path):
+    from cm_mitsuba.io import load_mesh, write_mesh
+
+    v = np.random.default_rng(3).random((30, 3))
+    f = np.array([[0, 1, 2], [2, 3, 4], [4, 5, 0]])
+    for suffix in (".ply", ".obj"):
+        back = load_mesh(write_mesh(tmp_path / f"m{suffix}", v, f))
+        assert np.array_equal(back.vertices, v) and np.array_equal(back.faces, f)
