@@ -141,8 +141,10 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     t0 = time.perf_counter()
     colors = objects.TexturedMesh(aligned, f_e, vertex_colors=colors_e)
     tex_cfg = HarmonizationConfig(progress=progress, seed=spec.seed, **_texture_options(spec, fast))
+    # fusion.colors = "image": the new region's colours from the edited image, projected through the camera
+    projection = (edited, view) if spec.fusion.get("colors", "generated") == "image" else None
     fused, texture_report = fuse_texture(blend.vertices, blend.faces, original, colors, out, tex_cfg,
-                                         texture_size=1024, seed=spec.seed)
+                                         texture_size=1024, seed=spec.seed, image_projection=projection)
     result.fused = fused
     stage("texture", t0, **texture_report)
 

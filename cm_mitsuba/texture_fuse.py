@@ -17,7 +17,7 @@ from .io import write_image, write_json
 from .objects import TexturedMesh
 from .texture import HarmonizationConfig, harmonize_texture
 from .texture_metrics import texture_report
-from .texture_regions import closest_surface_points, texture_regions, transfer_colors
+from .texture_regions import closest_surface_points, project_reference_image, texture_regions, transfer_colors
 
 
 def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -37,11 +37,13 @@ def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int)
 def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
                  reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
                  texture_size: int = 1024, samples: int = 4000, seed: int = 0,
-                 blend: float = 0.01) -> tuple[list[TexturedMesh], dict]:
+                 blend: float = 0.01, image_projection: tuple | None = None) -> tuple[list[TexturedMesh], dict]:
     """Harmonise and bake M_t^new; write ``fused.glb`` and the atlas into ``out``.
 
-    Returns the GLB's parts read back (for rendering) and the texture metrics
-    before and after harmonisation.
+    ``image_projection=(edited_image, view)`` takes the new region's initial base
+    colour from the edited reference image where the camera sees it (M_e's colours
+    elsewhere), instead of from M_e alone. Returns the GLB's parts read back (for
+    rendering) and the texture metrics before and after harmonisation.
     """
     out = Path(out)
     clock = [time.perf_counter()]
@@ -59,14 +61,23 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     new_points, new_normals = sample_faces(fused_vertices, new_f, samples, seed)
     pr_points, _ = sample_faces(fused_vertices, pr_f, int(1.5 * samples), seed + 1)
     diag = float(np.linalg.norm(fused_vertices.max(0) - fused_vertices.min(0)))
+    tri = fused_vertices[fused_faces]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
     def initial(points: np.ndarray) -> np.ndarray:
         # New surface that still lies on M_o (the re-made band away from the fillet) keeps M_o's
         # texture; it fades into M_e's colours over `blend` of distance from M_o's surface.
         _, _, d2 = closest_surface_points(points, original.vertices, original.faces)
         w = np.clip(np.sqrt(d2) / (blend * diag), 0.0, 1.0)[:, None]
-        return ((1 - w) * transfer_colors(points, original, pbr=True)
-                + w * transfer_colors(points, reference, pbr=True)).astype(np.float32)
+        generated = transfer_colors(points, reference, pbr=True)
+        if image_projection is not None:
+            image, view = image_projection
+            face, _, _ = closest_surface_points(points, fused_vertices, fused_faces)
+            normals = face_normals[face]
+            rgb, seen = project_reference_image(points, normals, image, view,
+                                                occluder=(fused_vertices, fused_faces))
+            generated[seen, :3] = rgb[seen, :3]
+        return ((1 - w) * transfer_colors(points, original, pbr=True) + w * generated).astype(np.float32)
 
     new_colors = initial(new_points)
     pr_colors = transfer_colors(pr_points, original, pbr=True)

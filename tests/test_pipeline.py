@@ -146,3 +146,11 @@ def test_cli_edit_on_real_meshes(shared_meshes, folder, name, tmp_path):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["stages"]["geometry"]["watertight"]
     assert {p.name: p.read_bytes() for p in work.iterdir()} == before
+
+
+def test_new_colours_from_the_projected_edited_image(tmp_path):
+    spec = EditSpec(mesh="builtin:cube", camera=Camera(origin=(2.4, 2.0, 2.8), width=96, height=96),
+                    fusion={"kind": "cylinder", "direction": [0.35, 1.0, 0.25], "size": 0.22, "colors": "image"})
+    report = run_edit(spec, tmp_path, **FAST).report
+    texture = report["stages"]["texture"]
+    assert texture["new_faces"] > 0 and texture["seam_de2000_median_after"] < 5.0
