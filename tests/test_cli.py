@@ -41,3 +41,23 @@ def test_unsupported_format(tmp_path, capsys):
 def test_help(command):
     out = subprocess.run([sys.executable, "-m", "cm_mitsuba.cli", command, "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "usage: cm-mitsuba" in out.stdout
+
+
+def test_fuse_command_on_mesh_files(tmp_path, capsys):
+    from cm_mitsuba import procedural
+    from cm_mitsuba.io import write_mesh
+
+    edit = procedural.builtin_case("sphere_cylinder_insert")
+    paths = [str(write_mesh(tmp_path / f"{name}.ply", *mesh))
+             for name, mesh in (("original", edit.original), ("region", edit.region), ("reference", edit.reference))]
+    out = tmp_path / "fused"
+    assert main(["fuse", *paths, "--iterations", "30", "--out", str(out), "--quiet", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["fused"]["watertight"] and (out / "fused.ply").is_file() and (out / "geometry.json").is_file()
+    assert main(["fuse", paths[0], paths[0].replace("original", "missing"), paths[2], "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("command", ["edit", "fuse"])
+def test_more_help(command):
+    out = subprocess.run([sys.executable, "-m", "cm_mitsuba.cli", command, "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--seed" in out.stdout and "--json" in out.stdout
