@@ -105,6 +105,12 @@ def spec_from_dict(data: dict, base: str | os.PathLike | None = None) -> EditSpe
         d["lifter"] = Backend(**d["lifter"]) if isinstance(d.get("lifter"), dict) else Backend(d.get("lifter", "procedural"))
     except (TypeError, KeyError) as exc:
         raise SpecError(f"malformed edit spec: {exc}") from None
+    if base is not None:  # file options of backends (the files backend) are relative to the spec too
+        for backend in (d["editor"], d["lifter"]):
+            for key in ("image", "mesh"):
+                value = backend.options.get(key)
+                if isinstance(value, str) and not os.path.isabs(value):
+                    backend.options[key] = str(Path(base) / value)
     return EditSpec(**d)
 
 
