@@ -251,17 +251,25 @@ def untangle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, sdf, gra
     although every vertex lies on it (or two sheets of the band cross).
     """
     v = vertices.copy()
-    band_faces = np.flatnonzero(free[faces].any(axis=1))
-    f = faces[band_faces]
+    in_band = free[faces].any(axis=1)
+    f = faces[in_band]
     edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     count = np.bincount(edges[:, 0], minlength=len(v)).astype(np.float64)
+    # frozen faces near the band can be crossed too: test the band against its surroundings
+    lo, hi = v[free].min(axis=0), v[free].max(axis=0)
+    pad = 0.1 * float(np.max(hi - lo))
+    centre = v[faces].mean(axis=1)
+    near = ~in_band & np.all((centre > lo - pad) & (centre < hi + pad), axis=1)
+    checked = np.concatenate([f, faces[near]])
     for k in range(rounds):
         bad = folded_faces(v, f, grad)
         if not bad.any():
-            pairs = self_intersecting_face_pairs(v, f)
+            pairs = self_intersecting_face_pairs(v, checked)
+            pairs = pairs[(pairs < len(f)).any(axis=1)]
             if len(pairs) == 0:
                 break
-            bad[pairs.ravel()] = True
+            hit = pairs.ravel()
+            bad[hit[hit < len(f)]] = True
         moving = np.unique(f[bad].ravel())
         moving = moving[free[moving]]
         if len(moving) == 0:

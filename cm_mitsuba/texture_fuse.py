@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .export import AtlasTooSmallError, bake_new_region, export_glb, load_glb_back
 from .io import write_image, write_json
@@ -37,7 +38,8 @@ def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int)
 def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
                  reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
                  texture_size: int = 1024, samples: int = 4000, seed: int = 0,
-                 blend: float = 0.01, image_projection: tuple | None = None) -> tuple[list[TexturedMesh], dict]:
+                 blend: float = 0.01, image_projection: tuple | None = None,
+                 palette: float | None = 0.3) -> tuple[list[TexturedMesh], dict]:
     """Harmonise and bake M_t^new; write ``fused.glb`` and the atlas into ``out``.
 
     ``image_projection=(edited_image, view)`` takes the new region's initial base
@@ -58,9 +60,15 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
                          "and new faces; pass the fused mesh as produced (vertex coordinates bit-identical)")
     new_f = fused_faces[regions.new_faces]
     pr_f = fused_faces[regions.preserved_faces]
-    new_points, new_normals = sample_faces(fused_vertices, new_f, samples, seed)
-    pr_points, _ = sample_faces(fused_vertices, pr_f, int(1.5 * samples), seed + 1)
     diag = float(np.linalg.norm(fused_vertices.max(0) - fused_vertices.min(0)))
+    new_points, new_normals = sample_faces(fused_vertices, new_f, samples, seed)
+    # The preserved palette the new region is matched to: M_t^pr around it (within `palette` of the
+    # diagonal), so an edit on one face of an object matches that face, not the whole object.
+    if palette is not None:
+        near = cKDTree(new_points).query(fused_vertices[pr_f].mean(axis=1))[0] < palette * diag
+        if near.sum() >= 50:
+            pr_f = pr_f[near]
+    pr_points, _ = sample_faces(fused_vertices, pr_f, int(1.5 * samples), seed + 1)
     tri = fused_vertices[fused_faces]
     face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
