@@ -7,18 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from . import cameras, objects
-from .io import InputError, load_mesh, write_image, write_json
+from .io import InputError, load_mesh, load_object, write_image, write_json
 from .render import mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
-
-
-def _object(spec: str) -> objects.TexturedMesh:
-    if spec.startswith("builtin:"):
-        name = spec.split(":", 1)[1]
-        makers = {"cube": objects.textured_rounded_cube, "sphere": objects.sphere, "capsule": objects.capsule}
-        if name not in makers:
-            raise InputError(f"unknown built-in object {name!r}; choose one of {', '.join(makers)}")
-        return makers[name]()
-    return load_mesh(spec)
 
 
 def render_views(mesh: objects.TexturedMesh, out: Path, views: list[cameras.View], spp: int,
@@ -37,7 +27,7 @@ def render_views(mesh: objects.TexturedMesh, out: Path, views: list[cameras.View
 
 
 def render(args: argparse.Namespace) -> dict:
-    mesh = _object(args.mesh)
+    mesh = load_object(args.mesh)
     if args.size < 8 or args.spp < 1 or args.views < 1:
         raise InputError("render needs --size >= 8, --spp >= 1 and --views >= 1")
     views = cameras.rig(mesh.vertices, n_views=args.views, elevations=(25.0,), resolution=args.size,

@@ -113,6 +113,19 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     return data[..., None] if data.ndim == 2 else data
 
 
+def load_object(spec: str):
+    """A mesh file, or a built-in object named ``builtin:cube`` / ``builtin:sphere`` / ``builtin:capsule``."""
+    from . import objects
+
+    if not str(spec).startswith("builtin:"):
+        return load_mesh(spec)
+    name = str(spec).split(":", 1)[1]
+    makers = {"cube": objects.textured_rounded_cube, "sphere": objects.sphere, "capsule": objects.capsule}
+    if name not in makers:
+        raise InputError(f"unknown built-in object {name!r}; choose one of {', '.join(makers)}")
+    return makers[name]()
+
+
 def load_mesh(path: str | os.PathLike):
     """Read a triangle mesh file as a :class:`~cm_mitsuba.objects.TexturedMesh`.
 

@@ -19,7 +19,7 @@ from .boolean import clean_mesh
 from .extract import extract_region
 from .geometry_blend import BlendConfig, fuse_geometry
 from .geometry_outputs import save_geometry_outputs
-from .io import InputError, load_mesh, write_image, write_json, write_mesh
+from .io import load_object, write_image, write_json, write_mesh
 from .render import camera_from_scene, mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
 from .spec import EditSpec
 from .texture import HarmonizationConfig
@@ -45,14 +45,8 @@ class EditResult:
 
 
 def load_original(spec: EditSpec) -> objects.TexturedMesh:
-    """M_o from the spec's mesh path or ``builtin:NAME``, welded (texture seams merged)."""
-    if spec.mesh.startswith("builtin:"):
-        name = spec.mesh.split(":", 1)[1]
-        makers = {"cube": objects.textured_rounded_cube}
-        if name not in makers:
-            raise InputError(f"unknown built-in object {name!r}; choose one of {', '.join(makers)}")
-        return makers[name]()
-    return load_mesh(spec.mesh)
+    """M_o from the spec's mesh path or ``builtin:NAME``."""
+    return load_object(spec.mesh)
 
 
 def run_edit(spec: EditSpec, out: str | Path, progress: bool = True, fast: bool = False) -> EditResult:

@@ -120,7 +120,7 @@ def normal_to_rgb(normal: np.ndarray, coverage: np.ndarray | None = None) -> np.
     return img
 
 
-def camera_from_scene(path: str) -> "Camera":
+def camera_from_scene(path: str):
     """The first sensor of a Mitsuba scene XML as a :class:`~cm_mitsuba.spec.Camera`."""
     import os
 

@@ -1,7 +1,6 @@
 """The camera rig frames its region: real renders of a sphere of the region's size."""
 from __future__ import annotations
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
