@@ -3,26 +3,23 @@
 Both solve the same problem (see tests/test_poisson.py for the convention mapping): a disk
 mask of a quarter of the image, source and target the same size, ``center`` at the mask's
 bounding-box centre, and ours blending under OpenCV's eroded mask. Median of 5 runs each, in
-one process. The last printed line is JSON: per size ``ours_ms``, ``opencv_ms``, ``ratio``
-(ours / OpenCV) and ``mean_abs_diff`` (8-bit units, over OpenCV's mask).
+one process, the two solvers taking turns (so both see the same machine load); one warm-up
+call each first (Dr.Jit compiles its kernels once, then caches them in ~/.drjit). The last
+printed line is JSON: per size ``ours_ms``, ``opencv_ms``, ``ratio`` (ours / OpenCV),
+``mean_abs_diff`` (8-bit units, over OpenCV's mask, against OpenCV's first call) and
+``opencv_drift`` (OpenCV's first against its last call: its output is not repeatable).
 
     /work/venv/bin/python bench/poisson.py [--sizes 512 2048] [--runs 5]
 """
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
-# Load the module by path: importing the cm_mitsuba package would start Mitsuba for nothing.
-_spec = importlib.util.spec_from_file_location(
-    "cm_mitsuba_poisson", Path(__file__).resolve().parents[1] / "cm_mitsuba" / "poisson.py")
-poisson = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(poisson)
+from cm_mitsuba import poisson        # selects libLLVM and starts Dr.Jit's LLVM backend
 
 try:
     import cv2
@@ -42,13 +39,21 @@ def test_images(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.round(t).astype(np.uint8), np.round(s).astype(np.uint8), mask
 
 
-def median_ms(fn, runs: int) -> tuple[float, object]:
-    times, out = [], None
+def median_ms(solvers: dict, runs: int) -> dict:
+    """Per solver: median milliseconds, the warm-up call's output and the last one's.
+
+    The solvers take turns after one warm-up call each.
+    """
+    times = {name: [] for name in solvers}
+    first = {name: fn() for name, fn in solvers.items()}
+    last = dict(first)
     for _ in range(runs):
-        start = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3), out
+        for name, fn in solvers.items():
+            start = time.perf_counter()
+            last[name] = fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: (float(np.median(times[name]) * 1e3), first[name], last[name])
+            for name in solvers}
 
 
 def main() -> None:
@@ -65,20 +70,29 @@ def main() -> None:
         if cv2 is not None:
             ours_mask = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=3) > 0
         t, s = t8.astype(np.float32), s8.astype(np.float32)
-        ours_ms, ours = median_ms(lambda: poisson.poisson_blend(t, s, ours_mask), args.runs)
-        entry = {"ours_ms": round(ours_ms, 1), "masked_pixels": int(ours_mask.sum())}
-        line = f"{n}x{n}x3, mask {mask.mean():.3f} of the image: ours {ours_ms:.1f} ms"
+        solvers = {"ours": lambda: poisson.poisson_blend(t, s, ours_mask)}
         if cv2 is not None:
             ys, xs = np.nonzero(mask)
             center = (int(xs.min() + (np.ptp(xs) + 1) // 2), int(ys.min() + (np.ptp(ys) + 1) // 2))
             m8 = mask.astype(np.uint8) * 255
-            cv_ms, theirs = median_ms(
-                lambda: cv2.seamlessClone(s8, t8, m8, center, cv2.NORMAL_CLONE), args.runs)
+            solvers["opencv"] = lambda: cv2.seamlessClone(s8, t8, m8, center, cv2.NORMAL_CLONE)
+        timings = median_ms(solvers, args.runs)
+        ours_ms, ours, ours_last = timings["ours"]
+        assert np.array_equal(ours, ours_last), "poisson_blend is deterministic"
+        entry = {"ours_ms": round(ours_ms, 1), "masked_pixels": int(ours_mask.sum())}
+        line = f"{n}x{n}x3, mask {mask.mean():.3f} of the image: ours {ours_ms:.1f} ms"
+        if cv2 is not None:
+            cv_ms, theirs, theirs_last = timings["opencv"]
             ours8 = np.clip(np.round(ours), 0, 255)
             diff = float(np.abs(ours8 - theirs)[mask].mean())
+            # OpenCV's result changes from call to call (it reads memory it did not write,
+            # measured with opencv-python 5.1 here): the diff uses its first call, and its
+            # own drift between the first and the last call is reported beside it.
+            drift = float(np.abs(theirs.astype(float) - theirs_last)[mask].mean())
             entry.update(opencv_ms=round(cv_ms, 1), ratio=round(ours_ms / cv_ms, 2),
-                         mean_abs_diff=round(diff, 3))
-            line += f", OpenCV {cv_ms:.1f} ms, ratio {ours_ms / cv_ms:.2f}, mean |diff| {diff:.2f}"
+                         mean_abs_diff=round(diff, 3), opencv_drift=round(drift, 3))
+            line += (f", OpenCV {cv_ms:.1f} ms, ratio {ours_ms / cv_ms:.2f}, mean |diff| "
+                     f"{diff:.2f} (OpenCV against itself: {drift:.2f})")
         print(line, flush=True)
         report[str(n)] = entry
     print(json.dumps(report))

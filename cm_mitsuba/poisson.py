@@ -10,35 +10,68 @@ Dropping missing neighbours at the image border is the Neumann condition there.
 
 Solver: only the mask's bounding box is touched, and the unknown is the *correction*
 ``c = f - s``. For plain cloning ``c`` is discrete-harmonic in Ω with the data ``t - s`` on the
-pixels around it, so it is smooth and cheap to resolve. All channels are solved at once by
-iterative refinement: the residual is formed in float64, and each correction of it is solved
-in float32 by conjugate gradients preconditioned with a geometric multigrid V(1,1)-cycle
-(vertex-centred coarsening, red-black Gauss–Seidel, bilinear interpolation). Grids are stored
-as their four 2x2 sub-lattices so that every red-black sweep is contiguous numpy slicing.
-After each float64 residual, one V-cycle estimates the remaining error (the preconditioned
-spectrum lies in about [0.75, 1.35]); refinement stops when that estimate is at most ``rtol``
-times the data range, and the estimate is added as a last correction. Boxes at most
-``_COARSEST`` cells across are solved directly in float64. Pure numpy/scipy: importing this
-module does not start Dr.Jit.
+pixels around it, so it is smooth and cheap to resolve. The work runs as Dr.Jit kernels on the
+LLVM backend (vectorised, on all cores; every size is an opaque kernel parameter, so a new
+image size compiles nothing). Iterative refinement: the residual is formed in float64, and
+each correction of it is solved in float32 by conjugate gradients preconditioned with a
+geometric multigrid V(1,1)-cycle (vertex-centred coarsening, red-black Gauss–Seidel, bilinear
+interpolation). Grids are stored as their four 2x2 sub-lattices, each channel one block of
+rows, so a red-black sweep reads two neighbours in place and two at a fixed offset. A V-cycle
+after each float64 residual estimates the remaining error; refinement stops when that estimate
+is at most ``_TRUST · rtol`` times the data range (the estimate can be low by the inverse of
+the preconditioned operator's smallest eigenvalue), and the estimate is added as a last
+correction. Boxes at most ``_DIRECT`` cells across are solved directly in float64 (scipy's
+sparse LU); the coarsest multigrid grid (at most ``_COARSEST`` across) by its dense inverse
+on the device, so that a V-cycle never waits for the host.
 """
 from __future__ import annotations
 
+import drjit as dr
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
+from drjit.llvm import Bool, Float, Float64, Int32, UInt8, UInt32
 
 __all__ = ["PoissonError", "poisson_blend"]
 
-_COARSEST = 48          # direct solve once a level is at most this many cells across
-_INNER_RTOL = 1e-4      # float32 CG: residual reduction per refinement step
+_DIRECT = 48            # boxes at most this many cells across: sparse LU, no multigrid
+_COARSEST = 16          # multigrid stops once a level is at most this many cells across
+_DENSE = 256            # a coarsest grid with at most this many unknowns: dense inverse
+_STORED = 1 << 17       # levels with at most this many cells store their index arrays
+_INNER_RTOL = 1e-4      # float32 CG: residual reduction of the first refinement step
 _MAX_INNER = 50
+_MARGIN = 0.3           # CG reduces the residual 1/_MARGIN further than the estimate asks
 _MAX_REFINE = 10
+_TRUST = 0.2            # accept a V-cycle error estimate of at most this part of rtol
 _SUBLATTICES = ((0, 0), (0, 1), (1, 0), (1, 1))   # red: 0 and 3, black: 1 and 2
 _RED, _BLACK = (0, 3), (1, 2)
+_STEPS = ((0, -1), (0, 1), (-1, 0), (1, 0))
+# Neighbour of sub-lattice k in direction d: (sub-lattice, row offset, column offset).
+_NEIGHBOURS = tuple(tuple((2 * ((a + dy) % 2) + (b + dx) % 2, (a + dy) // 2, (b + dx) // 2)
+                          for dy, dx in _STEPS) for a, b in _SUBLATTICES)
+_TINY = np.finfo(float).tiny
+_TINY32 = 1e-30
 
 
 class PoissonError(ValueError):
     """Bad input to :func:`poisson_blend`; the message names the problem and the fix."""
+
+
+class _Divisor:
+    """``divmod(q, n)`` of non-negative Int32 lanes in a kernel, without recompiling per ``n``.
+
+    Float64 is exact here (q < 2^31) and vectorises; integer division does not.
+    """
+
+    def __init__(self, n: int):
+        self.n, self.inverse = dr.opaque(Int32, n), dr.opaque(Float64, 1.0 / n)
+
+    def __repr__(self) -> str:
+        return f"_Divisor({self.n[0]})"
+
+    def __call__(self, q: Int32) -> tuple[Int32, Int32]:
+        d = Int32(dr.floor((Float64(q) + 0.5) * self.inverse))
+        return d, q - d * self.n
 
 
 # ----------------------------------------------------------------------------------------------
@@ -47,159 +80,281 @@ class PoissonError(ValueError):
 
 def _degree(active: np.ndarray, framed: np.ndarray) -> np.ndarray:
     """|N_p| for active cells: their neighbours inside the image (``framed`` has a frame)."""
-    count = (framed[:-2, 1:-1].astype(np.int8) + framed[2:, 1:-1] + framed[1:-1, :-2]
+    count = (framed[:-2, 1:-1].astype(np.uint8) + framed[2:, 1:-1] + framed[1:-1, :-2]
              + framed[1:-1, 2:])
-    return np.where(active, count, 0)
+    return np.where(active, count, 0).astype(np.uint8)
+
+
+def _sum4(t: list) -> object:
+    return (t[0] + t[1]) + (t[2] + t[3])
+
+
+def _lane_channel(size: int, ends: list) -> UInt32:
+    """The channel of each lane of a channel-blocked array (``ends``: opaque block ends)."""
+    q, c = dr.arange(Int32, size), UInt32(0)
+    for k, end in enumerate(ends):
+        c = dr.select(q >= end, UInt32(k + 1), c)
+    return c
 
 
 class _Level:
     """The masked 5-point operator ``D_p x_p - Σ_q x_q`` on one grid, as four 2x2 sub-lattices.
 
-    Arrays on a level have shape (C, 4, h + 2, w + 2): sub-lattice ``k = 2a + b`` holds the
-    cells (2i + a, 2j + b), framed by zeros. Inactive cells hold 0, so the frame and the mask
-    need no special cases in the stencil.
+    A vector on a level is a list of four Dr.Jit arrays; sub-lattice ``k = 2a + b`` holds the
+    cells (2i + a, 2j + b) of every channel, channel ``c`` in rows ``c (h + 2)`` onwards, each
+    channel framed by zeros. Inactive cells hold 0 and have degree 0, so the frame and the mask
+    need no special cases in the stencil. A grid of odd size gets one inactive row or column.
+    The level's *natural* layout (one array, channel blocks of the (H + 2) x (W + 2) framed
+    grid) is its parent's sub-lattice layout, or the crop's for the finest level.
     """
 
-    def __init__(self, active: np.ndarray, framed: np.ndarray, channels: int):
-        self.active = active
+    def __init__(self, active: np.ndarray, framed: np.ndarray, channels: int,
+                 natural: tuple[int, int]):
         h, w = active.shape[0] // 2, active.shape[1] // 2
-        self.h, self.w = h, w
+        self.h, self.w, self.channels = h, w, channels
+        self.block = (h + 2) * (w + 2)
+        self.size = channels * self.block
         degree = _degree(active, framed)
-        split = np.stack([degree[a::2, b::2] for a, b in _SUBLATTICES])[:, None]
-        self.degree = split.astype(np.float32)
-        self.inverse = np.where(split > 0, 1.0 / np.maximum(split, 1), 0.0).astype(np.float32)
-        self.mask = (split > 0).astype(np.float32)
-        self.interp = self.mask * np.array([1, 0.5, 0.5, 0.25], np.float32)[:, None, None, None]
-        self.interior = (slice(None), slice(1, h + 1), slice(1, w + 1))
-        self.neighbours = []
+        self.degree = []
         for a, b in _SUBLATTICES:
-            views = []
-            for dy, dx in ((0, -1), (0, 1), (-1, 0), (1, 0)):
-                (di, a2), (dj, b2) = divmod(a + dy, 2), divmod(b + dx, 2)
-                views.append((2 * a2 + b2, (slice(None), slice(1 + di, 1 + di + h),
-                                            slice(1 + dj, 1 + dj + w))))
-            self.neighbours.append(views)
-        shape = (channels, 4, h + 2, w + 2)
-        self.x = np.zeros(shape, np.float32)
-        self.b = np.zeros(shape, np.float32)
-        self.r = np.zeros(shape, np.float32)
-        self.tmp = np.empty((channels, h, w), np.float32)
-        self.coarse_rhs = np.empty((channels, h, w), np.float32)
-        self.coarse_x = np.zeros((channels, h + 2, w + 2), np.float32)
+            d = np.zeros((channels, h + 2, w + 2), np.uint8)
+            d[:, 1:-1, 1:-1] = degree[None, a::2, b::2]
+            self.degree.append(UInt8(d.ravel()))
+        self.row, self.last = dr.opaque(Int32, w + 2), dr.opaque(Int32, self.size - 1)
+        self.channel_ends = [dr.opaque(Int32, (c + 1) * self.block) for c in range(channels - 1)]
+        self.by_block, self.by_row = _Divisor(self.block), _Divisor(w + 2)
+        big_h, big_w = natural
+        # Sub-lattice (a, b) has ceil((H - a) / 2) rows of natural cells; the rest is padding.
+        self.extent = [(dr.opaque(Int32, (big_h - a + 1) // 2), dr.opaque(Int32, (big_w - b + 1) // 2))
+                       for a, b in _SUBLATTICES]
+        self.natural_row = dr.opaque(Int32, big_w + 2)
+        self.natural_block = dr.opaque(Int32, (big_h + 2) * (big_w + 2))
+        self.natural_size = channels * (big_h + 2) * (big_w + 2)
+        self.natural_h, self.natural_w = dr.opaque(Int32, big_h), dr.opaque(Int32, big_w)
+        self.natural_by_block = _Divisor((big_h + 2) * (big_w + 2))
+        self.natural_by_row = _Divisor(big_w + 2)
+        self._inverse, self._shift, self._cells, self._natural = {}, {}, {}, {}
 
     def __repr__(self) -> str:
-        return f"_Level(shape={self.active.shape}, unknowns={int(self.active.sum())})"
+        return f"_Level(sub-lattices={self.h}x{self.w}, channels={self.channels})"
 
-    def split(self, natural: np.ndarray, out: np.ndarray) -> np.ndarray:
-        for k, (a, b) in enumerate(_SUBLATTICES):
-            out[:, k][self.interior] = natural[:, a::2, b::2]
-        return out
+    # ------------------------------------------------------------------------- stencil parts
+    # Index and coefficient expressions are built once per level and stay lazy: every kernel
+    # that uses one recomputes it inline, and Python traces it only once.
+    def _keep(self, value):
+        """Small levels are bound by tracing and launches, not memory: store their index
+        arrays instead of recomputing them in every kernel."""
+        if self.size <= _STORED:
+            dr.eval(value)
+        return value
 
-    def merge(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
-        for k, (a, b) in enumerate(_SUBLATTICES):
-            out[:, a::2, b::2] = x[:, k][self.interior]
-        return out
+    def inverse(self, k: int) -> Float:
+        if k not in self._inverse:
+            d = Float(self.degree[k])
+            self._inverse[k] = dr.select(d > 0, dr.rcp(d), 0.0)
+        return self._inverse[k]
 
-    def neighbour_sum(self, x: np.ndarray, k: int, out: np.ndarray) -> np.ndarray:
-        (k0, s0), (k1, s1), (k2, s2), (k3, s3) = self.neighbours[k]
-        np.add(x[:, k0][s0], x[:, k1][s1], out=out)
-        np.add(out, x[:, k2][s2], out=out)
-        return np.add(out, x[:, k3][s3], out=out)
+    def shifted(self, x, di: int, dj: int):
+        """``x`` read at a fixed offset of (di rows, dj columns) within its sub-lattice."""
+        if di == 0 and dj == 0:
+            return x
+        if (di, dj) not in self._shift:
+            lane = dr.arange(Int32, self.size) + (di * self.row + dj)
+            self._shift[di, dj] = self._keep(UInt32(dr.clip(lane, 0, self.last)))
+        return dr.gather(type(x), x, self._shift[di, dj])
 
-    def apply(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out = A x`` in float32, as ``D (x - Σ/D)`` so inactive cells need no mask."""
-        for k in range(4):
-            q = out[:, k][self.interior]
-            self.neighbour_sum(x, k, q)
-            q *= self.inverse[k]
-            np.subtract(x[:, k][self.interior], q, out=q)
-            q *= self.degree[k]
-        return out
+    def neighbours(self, x: list, k: int):
+        return _sum4([self.shifted(x[k2], di, dj) for k2, di, dj in _NEIGHBOURS[k]])
 
-    def residual64(self, x: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out = b - A x`` in float64 with exact integer coefficients (no rounded 1/D)."""
-        tmp = np.empty(self.tmp.shape)
-        for k in range(4):
-            r = out[:, k][self.interior]
-            self.neighbour_sum(x, k, r)
-            r *= self.mask[k]
-            r += b[:, k][self.interior]
-            r -= np.multiply(self.degree[k], x[:, k][self.interior], out=tmp)
-        return out
+    def relax(self, x: list, b: list, k: int) -> Float:
+        return (b[k] + self.neighbours(x, k)) * self.inverse(k)
 
-    def smooth(self, x: np.ndarray, b: np.ndarray, colour: tuple[int, int]) -> None:
+    def residual(self, x: list, b: list, k: int):
+        d = type(x[k])(self.degree[k])
+        return dr.select(d > 0, b[k] + self.neighbours(x, k) - d * x[k], 0)
+
+    def smooth(self, x: list, b: list, colour: tuple[int, int]) -> None:
         for k in colour:
-            s = self.neighbour_sum(x, k, self.tmp)
-            s += b[:, k][self.interior]
-            np.multiply(s, self.inverse[k], out=x[:, k][self.interior])
+            x[k] = self.relax(x, b, k)
+        dr.eval(x[colour[0]], x[colour[1]])
 
-    def red_residual(self, x: np.ndarray, b: np.ndarray) -> None:
-        """Residual on the red cells; after a black sweep the black residual is exactly 0."""
-        for k in _RED:
-            r = self.r[:, k][self.interior]
-            self.neighbour_sum(x, k, r)
-            r += b[:, k][self.interior]
-            r *= self.inverse[k]
-            r -= x[:, k][self.interior]
-            r *= self.degree[k]
+    # ----------------------------------------------------------------- grid transfer (coarse)
+    def cells(self, k: int) -> tuple[Int32, Int32, Int32, Bool]:
+        """Channel and natural (row, column) of sub-lattice ``k``'s lanes, and which are real."""
+        if k not in self._cells:
+            a, b = _SUBLATTICES[k]
+            c, rest = self.by_block(dr.arange(Int32, self.size))
+            i, j = self.by_row(rest)
+            rows, cols = self.extent[k]
+            real = (i >= 1) & (i <= rows) & (j >= 1) & (j <= cols)
+            self._cells[k] = self._keep((c, 2 * i + (a - 2), 2 * j + (b - 2), real))
+        return self._cells[k]
 
-    def restrict(self) -> np.ndarray:
-        """Pᵀ r for bilinear P (black residual is 0): coarse cell (i, j) is fine (2i, 2j)."""
-        h, w = self.h, self.w
-        r0, r3 = self.r[:, 0], self.r[:, 3]
-        out = self.coarse_rhs
-        np.add(r3[:, 1:h + 1, 1:w + 1], r3[:, :h, 1:w + 1], out=out)
-        out += r3[:, 1:h + 1, :w]
-        out += r3[:, :h, :w]
-        out *= 0.25
-        out += r0[self.interior]
+    def natural_index(self, k: int) -> tuple[UInt32, Bool]:
+        """Where sub-lattice ``k``'s cells sit in the natural framed layout."""
+        if k not in self._natural:
+            c, y, x, real = self.cells(k)
+            index = UInt32(c * self.natural_block + (y + 1) * self.natural_row + x + 1)
+            self._natural[k] = self._keep((index, real))
+        return self._natural[k]
+
+    def merge(self, x: list):
+        """The four sub-lattices interleaved into the natural framed layout (one gather each,
+        masked: a scatter into zeros would cost a memset and a kernel per sub-lattice)."""
+        c, rest = self.natural_by_block(dr.arange(Int32, self.natural_size))
+        y, x_ = self.natural_by_row(rest)
+        y, x_ = y - 1, x_ - 1
+        real = (y >= 0) & (y < self.natural_h) & (x_ >= 0) & (x_ < self.natural_w)
+        index = UInt32(c * self.block + ((y >> 1) + 1) * self.row + (x_ >> 1) + 1)
+        k = (y & 1) * 2 + (x_ & 1)
+        out = dr.zeros(type(x[0]), 1)
+        for j in range(4):
+            out = dr.select(k == j, dr.gather(type(x[j]), x[j], index, real & (k == j)), out)
+        dr.eval(out)
         return out
 
-    def prolong(self, e: np.ndarray, x: np.ndarray) -> None:
-        """``x += mask · P e`` for the zero-framed coarse correction ``e`` (C, h + 2, w + 2)."""
-        h, w = self.h, self.w
-        e00, e01 = e[:, 1:h + 1, 1:w + 1], e[:, 1:h + 1, 2:w + 2]
-        e10, e11 = e[:, 2:h + 2, 1:w + 1], e[:, 2:h + 2, 2:w + 2]
-        t = self.tmp
-        x[:, 0][self.interior] += e00
-        for k, extra in ((1, (e01,)), (2, (e10,)), (3, (e01, e10, e11))):
-            np.add(e00, extra[0], out=t)
-            for more in extra[1:]:
-                t += more
-            t *= self.interp[k]
-            x[:, k][self.interior] += t
+    def restrict_from(self, fine: "_Level", r0: Float, r3: Float) -> list:
+        """Pᵀ r of the fine red residual (its black residual is 0), in this level's layout.
+
+        Coarse cell (i, j) is fine cell (2i, 2j): fine sub-lattice 0 and its four diagonal
+        neighbours in sub-lattice 3, at weights 1 and 1/4.
+        """
+        out = []
+        for k in range(4):
+            index, real = self.natural_index(k)
+            at = Int32(index)
+            r3_at = [dr.gather(Float, r3, UInt32(at + o), real)
+                     for o in (0, -fine.row, -1, -fine.row - 1)]
+            out.append(dr.gather(Float, r0, index, real) + 0.25 * _sum4(r3_at))
+        dr.eval(out)
+        return out
+
+    def restrict(self, r0: Float, r3: Float) -> Float:
+        """Pᵀ r in natural layout (for a directly solved coarse grid)."""
+        s = self.shifted
+        out = r0 + 0.25 * _sum4([r3, s(r3, -1, 0), s(r3, 0, -1), s(r3, -1, -1)])
+        dr.eval(out)
+        return out
+
+    def prolong(self, e: Float, x: list) -> None:
+        """``x += mask · P e`` for the coarse correction ``e`` in natural layout."""
+        s = self.shifted
+        e01, e10, e11 = s(e, 0, 1), s(e, 1, 0), s(e, 1, 1)
+        inside = [Float(d) > 0 for d in self.degree]
+        x[0] = x[0] + e                    # coarse cells are the fine sub-lattice 0
+        x[1] = x[1] + dr.select(inside[1], 0.5 * (e + e01), 0)
+        x[2] = x[2] + dr.select(inside[2], 0.5 * (e + e10), 0)
+        x[3] = x[3] + dr.select(inside[3], 0.25 * _sum4([e, e01, e10, e11]), 0)
+        dr.eval(x)
+
+    # -------------------------------------------------------------------- per-channel algebra
+    def per_channel(self, values: Float) -> Float:
+        """Per-channel scalars (a C-lane array, left on the device) broadcast to the cells."""
+        return dr.gather(Float, values, _lane_channel(self.size, self.channel_ends))
+
+    def channel_sum(self, products: Float) -> Float:
+        """Per-channel sums of an evaluated cell array (C lanes)."""
+        return dr.block_sum(products, self.block)
+
+    def search_direction(self, z: list, p: list | None, beta: Float | None,
+                         e: list | None, alpha: Float | None):
+        """``p' = z + β p``, ``q = A p'``, the products ``p'·q`` and ``e + α p``, in one kernel.
+
+        (The update of ``e`` by the previous step rides along: it reads ``p`` anyway.)
+        """
+        if p is None:
+            new, get = z, (lambda k2, di, dj: self.shifted(z[k2], di, dj))
+        else:
+            new = [zk + beta * pk for zk, pk in zip(z, p)]
+            get = (lambda k2, di, dj: self.shifted(z[k2], di, dj)
+                   + beta * self.shifted(p[k2], di, dj))
+            e = [ek + alpha * pk for ek, pk in zip(e, p)]
+        q = []
+        for k in range(4):
+            d = Float(self.degree[k])
+            around = _sum4([get(k2, di, dj) for k2, di, dj in _NEIGHBOURS[k]])
+            q.append(d * new[k] - dr.select(d > 0, around, 0))
+        products = _sum4([nk * qk for nk, qk in zip(new, q)])
+        dr.eval(new, q, products, e)
+        return new, q, products, e
+
+
+def _operator(active: np.ndarray, framed: np.ndarray) -> tuple[np.ndarray, sp.csc_matrix]:
+    """The active cells (flat indices) and the masked 5-point matrix over them."""
+    h, w = active.shape
+    cells = np.flatnonzero(active)
+    index = -np.ones(h * w, np.int64)
+    index[cells] = np.arange(cells.size)
+    rows, cols = [cells], [cells]
+    vals = [_degree(active, framed).ravel()[cells].astype(np.float64)]
+    for step, pairs in ((1, active[:, :-1] & active[:, 1:]), (w, active[:-1] & active[1:])):
+        edges = np.zeros((h, w), bool)
+        edges[:pairs.shape[0], :pairs.shape[1]] = pairs     # cell p links to p + step
+        p = np.flatnonzero(edges)
+        for a, b in ((p, p + step), (p + step, p)):
+            rows.append(a), cols.append(b), vals.append(-np.ones(p.size))
+    rows, cols = index[np.concatenate(rows)], index[np.concatenate(cols)]
+    return cells, sp.csc_matrix((np.concatenate(vals), (rows, cols)), shape=(cells.size,) * 2)
 
 
 class _Direct:
-    """Sparse LU of the masked operator on the coarsest grid (natural layout)."""
+    """Sparse LU of the masked operator (float64, on the host; natural framed layout)."""
 
-    def __init__(self, active: np.ndarray, framed: np.ndarray):
-        h, w = active.shape
-        cells = np.flatnonzero(active)
-        index = -np.ones(h * w, np.int64)
-        index[cells] = np.arange(cells.size)
-        rows, cols = [cells], [cells]
-        vals = [_degree(active, framed).ravel()[cells].astype(np.float64)]
-        for step, pairs in ((1, active[:, :-1] & active[:, 1:]), (w, active[:-1] & active[1:])):
-            edges = np.zeros((h, w), bool)
-            edges[:pairs.shape[0], :pairs.shape[1]] = pairs     # cell p links to p + step
-            p = np.flatnonzero(edges)
-            for a, b in ((p, p + step), (p + step, p)):
-                rows.append(a), cols.append(b), vals.append(-np.ones(p.size))
-        rows, cols = index[np.concatenate(rows)], index[np.concatenate(cols)]
-        matrix = sp.csc_matrix((np.concatenate(vals), (rows, cols)), shape=(cells.size,) * 2)
-        self.cells, self.lu = cells, spl.splu(matrix)
+    def __init__(self, active: np.ndarray, framed: np.ndarray, channels: int):
+        self.cells, matrix = _operator(active, framed)
+        self.lu = spl.splu(matrix)
+        self.shape = (channels, active.shape[0] + 2, active.shape[1] + 2)
 
     def __repr__(self) -> str:
         return f"_Direct(unknowns={self.cells.size})"
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        """``A⁻¹ b`` for (C, h, w) ``b``, zero on inactive cells, in float64."""
-        channels = b.shape[0]
-        x = np.zeros(b.shape)
-        flat = b.reshape(channels, -1)[:, self.cells].T.astype(np.float64)
-        x.reshape(channels, -1)[:, self.cells] = self.lu.solve(flat).T
-        return x
+    def solve(self, rhs):
+        """``A⁻¹ rhs`` for a framed natural-layout Dr.Jit array, as the same type."""
+        channels, rows, cols = self.shape
+        b = rhs.numpy().reshape(self.shape)[:, 1:-1, 1:-1].reshape(channels, -1)
+        inner = np.zeros((channels, (rows - 2) * (cols - 2)))
+        inner[:, self.cells] = self.lu.solve(b[:, self.cells].T.astype(np.float64)).T
+        x = np.zeros(self.shape)
+        x[:, 1:-1, 1:-1] = inner.reshape(channels, rows - 2, cols - 2)
+        return type(rhs)(x.ravel().astype(np.float32 if type(rhs) is Float else np.float64))
+
+
+class _Dense:
+    """The coarsest grid's inverse as a dense float32 matrix on the device.
+
+    Solving on the device keeps a V-cycle free of host round trips, so kernels queue up
+    while Python traces the next ones.
+    """
+
+    def __init__(self, active: np.ndarray, framed: np.ndarray, channels: int):
+        cells, matrix = _operator(active, framed)
+        inverse = np.linalg.inv(matrix.toarray())
+        n = cells.size
+        self.n, self.channels = n, channels
+        self.inverse = Float(((inverse + inverse.T) / 2).astype(np.float32).ravel())
+        h, w = active.shape
+        framed_index = (cells // w + 1) * (w + 2) + cells % w + 1
+        block = (h + 2) * (w + 2)
+        self.cells = UInt32((framed_index[None] + block * np.arange(channels)[:, None])
+                            .astype(np.uint32).ravel())
+        # Natural framed cell -> its unknown (c n + i), or -1: the result is a gather.
+        unknown = -np.ones((channels, block), np.int32)
+        unknown[:, framed_index] = np.arange(channels * n, dtype=np.int32).reshape(channels, n)
+        self.unknown = Int32(unknown.ravel())
+        self.by_matrix, self.by_row = _Divisor(n * n), _Divisor(n)
+
+    def __repr__(self) -> str:
+        return f"_Dense(unknowns={self.n})"
+
+    def solve(self, rhs: Float) -> Float:
+        lane = dr.arange(Int32, self.channels * self.n * self.n)
+        c, entry = self.by_matrix(lane)
+        i, j = self.by_row(entry)
+        b = dr.gather(Float, rhs, dr.gather(UInt32, self.cells, UInt32(c * self.n + j)))
+        x = dr.block_sum(dr.gather(Float, self.inverse, UInt32(entry)) * b, self.n)
+        out = dr.gather(Float, x, UInt32(self.unknown), self.unknown >= 0)
+        dr.eval(out)
+        return out
 
 
 def _hierarchy(active: np.ndarray, framed: np.ndarray, channels: int) -> list:
@@ -209,104 +364,217 @@ def _hierarchy(active: np.ndarray, framed: np.ndarray, channels: int) -> list:
     the image: cells outside it are Neumann, inactive cells inside it Dirichlet.
     """
     levels = []
-    while max(active.shape) > _COARSEST:
+    while max(active.shape) > (_COARSEST if levels else _DIRECT):
+        # Odd sizes get an inactive row/column; the frame moves out with its value, so the
+        # cells beside the new row see the same neighbour as before.
+        pad = ((0, active.shape[0] % 2), (0, active.shape[1] % 2))
+        even, even_framed = np.pad(active, pad), np.pad(framed, pad, mode="edge")
         # The coarse frame is the fine frame: a coarse grid ends where the fine grid does.
-        keep = [np.r_[0, 1:n + 2:2] for n in active.shape]
-        coarse_active, coarse_framed = active[::2, ::2], framed[np.ix_(*keep)]
+        keep = [np.r_[0, 1:n + 2:2] for n in even.shape]
+        coarse_active, coarse_framed = even[::2, ::2], even_framed[np.ix_(*keep)]
         # A coarse grid without Dirichlet cells would be singular (all-Neumann): stop before.
         if not (coarse_active.any() and (coarse_framed[1:-1, 1:-1] & ~coarse_active).any()):
             break
-        levels.append(_Level(active, framed, channels))
+        levels.append(_Level(even, even_framed, channels, active.shape))
         active, framed = coarse_active, coarse_framed
-    levels.append(_Direct(active, framed))
+    dense = levels and active.sum() <= _DENSE
+    levels.append((_Dense if dense else _Direct)(active, framed, channels))
     return levels
 
 
-def _vcycle(levels: list, k: int) -> np.ndarray:
-    """Symmetric V(1,1) cycle on ``levels[k].b`` from zero: an SPD preconditioner for CG."""
+# ----------------------------------------------------------------------------------------------
+# Solver
+# ----------------------------------------------------------------------------------------------
+
+def _vcycle(levels: list, k: int, b: list) -> list:
+    """Symmetric V(1,1) cycle from zero (an SPD preconditioner for CG).
+
+    The last red sweep is left lazy, so that whoever reads the result fuses it.
+    """
     level = levels[k]
-    x, b = level.x, level.b
+    x = [None] * 4
     for j in _RED:                                   # red sweep from x = 0: no neighbours yet
-        np.multiply(b[:, j][level.interior], level.inverse[j], out=x[:, j][level.interior])
+        x[j] = b[j] * level.inverse(j)
+    dr.eval(x[0], x[3])
     level.smooth(x, b, _BLACK)
-    level.red_residual(x, b)
-    rhs = level.restrict()
-    e = level.coarse_x
-    inner = e[level.interior]
+    r0, r3 = level.residual(x, b, 0), level.residual(x, b, 3)
+    dr.eval(r0, r3)
     coarse = levels[k + 1]
-    if isinstance(coarse, _Direct):
-        inner[...] = coarse.solve(rhs)
+    if isinstance(coarse, _Level):
+        xc = _vcycle(levels, k + 1, coarse.restrict_from(level, r0, r3))
+        dr.eval(xc[0], xc[3])                        # one kernel: merge gathers from them
+        e = coarse.merge(xc)
     else:
-        coarse.split(rhs, coarse.b)
-        coarse.merge(_vcycle(levels, k + 1), inner)
+        e = coarse.solve(level.restrict(r0, r3))
     level.prolong(e, x)
     level.smooth(x, b, _BLACK)
-    level.smooth(x, b, _RED)
+    for j in _RED:
+        x[j] = level.relax(x, b, j)
     return x
 
 
-def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Per-channel inner products (BLAS: channels are contiguous)."""
-    return np.array([np.dot(a.ravel(), b.ravel()) for a, b in zip(u, v)], np.float64)
+def _precondition(levels: list, r: list, estimate: bool = False):
+    """``z = M⁻¹ r`` (evaluated), the per-channel ``r·z`` and, if asked, ``max |z|``."""
+    fine = levels[0]
+    z = _vcycle(levels, 0, r)
+    products = _sum4([rk * zk for rk, zk in zip(r, z)])
+    if not estimate:
+        dr.eval(z, products)
+        return z, fine.channel_sum(products), None
+    largest = dr.maximum(dr.maximum(dr.abs(z[0]), dr.abs(z[1])),
+                         dr.maximum(dr.abs(z[2]), dr.abs(z[3])))
+    dr.eval(z, products, largest)
+    return z, fine.channel_sum(products), float(dr.max(largest)[0])
 
 
-def _cg32(levels: list, b: np.ndarray, tolerance: float) -> tuple[np.ndarray, bool]:
+def _cg32(levels: list, b: list, tolerance: float) -> tuple[list, bool]:
     """Float32 multigrid-preconditioned CG for ``A e = b`` from ``e = 0``.
 
-    Returns ``(e, final)``. The first V-cycle estimates ``A⁻¹ b`` to within the preconditioned
-    spectrum (about [0.75, 1.35] here); if that is at most ``tolerance`` everywhere the
-    estimate itself is returned as final. Otherwise CG runs to a residual of
-    ``_INNER_RTOL`` · |b|.
+    Returns ``(e, final)``. The first V-cycle estimates ``A⁻¹ b``; if that is at most
+    ``_TRUST · tolerance`` everywhere the estimate itself is returned as final. Otherwise CG
+    reduces the residual as far as the estimate says the error must shrink (times
+    ``_MARGIN``; falling short only costs another refinement step), but by at least 10 and
+    at most ``_INNER_RTOL``, which float32 CG reaches reliably. Later V-cycles are no such
+    estimate: CG leaves its residual in the extreme eigenvectors, and accepting them
+    under-solved irregular masks by 3x. The CG scalars stay on the device: the only host
+    read per iteration is the convergence test.
     """
     fine = levels[0]
-    np.copyto(fine.b, b)
-    z = _vcycle(levels, 0)
-    if np.abs(z).max() <= tolerance:
-        return z.copy(), True
-    goal = _INNER_RTOL ** 2 * _dot(b, b)
-    e = np.zeros_like(b)
-    r = b.copy()
-    q = np.zeros_like(b)
-    tmp = np.empty_like(b)
-    p = z.copy()
-    rz = _dot(r, z)
+    z, rz, largest = _precondition(levels, b, estimate=True)
+    if largest <= _TRUST * tolerance:
+        return z, True
+    reduction = min(max(_INNER_RTOL, _MARGIN * tolerance / largest), 0.1)
+    goal = reduction ** 2 * fine.channel_sum(_sum4([bk * bk for bk in b])).numpy()
+    e = [dr.zeros(Float, fine.size) for _ in range(4)]
+    r, p, beta, alpha = list(b), None, None, None
     for _ in range(_MAX_INNER):
-        fine.apply(p, q)
-        alpha = (rz / np.maximum(_dot(p, q), np.finfo(float).tiny)).astype(np.float32)
-        alpha = alpha[:, None, None, None]
-        e += np.multiply(p, alpha, out=tmp)
-        r -= np.multiply(q, alpha, out=tmp)
-        if np.all(_dot(r, r) <= goal):
+        p, q, pq, e = fine.search_direction(z, p, beta, e, alpha)
+        alpha = fine.per_channel(rz) / dr.maximum(fine.per_channel(fine.channel_sum(pq)), _TINY32)
+        r = [rk - alpha * qk for rk, qk in zip(r, q)]
+        rr = _sum4([rk * rk for rk in r])
+        dr.eval(r, rr)
+        if np.all(fine.channel_sum(rr).numpy() <= goal):
             break
-        # Polak-Ribière β tolerates the float32 rounding inside the preconditioner.
-        r_z_old = _dot(r, z)
-        np.copyto(fine.b, r)
-        z = _vcycle(levels, 0)
-        rz_new = _dot(r, z)
-        beta = ((rz_new - r_z_old) / np.maximum(rz, np.finfo(float).tiny)).astype(np.float32)
+        z, rz_new, _ = _precondition(levels, r)
+        beta = fine.per_channel(rz_new) / dr.maximum(fine.per_channel(rz), _TINY32)
         rz = rz_new
-        p *= beta[:, None, None, None]
-        p += z
-    return e, False
+    return [ek + alpha * pk for ek, pk in zip(e, p)], False
 
 
-def _solve(levels: list, b: np.ndarray, tolerance: float) -> np.ndarray:
-    """Iterative refinement: float64 residuals, float32 multigrid-CG corrections.
-
-    ``b`` is float64, in the fine level's sub-lattice layout (natural for a direct solve).
-    """
+def _solve(levels: list, b: list, tolerance: float) -> list:
+    """Iterative refinement: float64 residuals, float32 multigrid-CG corrections."""
     fine = levels[0]
-    if isinstance(fine, _Direct):
-        return fine.solve(b)
-    x = np.zeros_like(b)
-    r = b.copy()
+    x = [dr.zeros(Float64, fine.size) for _ in range(4)]
+    r = b
     for _ in range(_MAX_REFINE):
-        e, final = _cg32(levels, r.astype(np.float32), tolerance)
-        x += e
+        e, final = _cg32(levels, [Float(rk) for rk in r], tolerance)
+        x = [xk + Float64(ek) for xk, ek in zip(x, e)]
+        dr.eval(x)
         if final:
             return x
-        fine.residual64(x, b, r)
+        r = [fine.residual(x, b, k) for k in range(4)]
+        dr.eval(r)
     raise RuntimeError("poisson_blend: the solver did not converge; please report this mask")
+
+
+# ----------------------------------------------------------------------------------------------
+# Right-hand side and result (kernels over the crop)
+# ----------------------------------------------------------------------------------------------
+
+class _Crop:
+    """The mask's bounding box (plus one pixel) as Dr.Jit arrays, channel-last like numpy."""
+
+    def __init__(self, t: np.ndarray, s: np.ndarray, m: np.ndarray):
+        self.h, self.w = m.shape
+        self.channels = t.shape[2]
+        self.t, self.s = (_upload(a) for a in (t, s))
+        self.m = Bool(np.ascontiguousarray(m).ravel())
+        self.height, self.width = dr.opaque(Int32, self.h), dr.opaque(Int32, self.w)
+
+    def __repr__(self) -> str:
+        return f"_Crop({self.h}x{self.w}x{self.channels})"
+
+    def inside(self, y: Int32, x: Int32) -> Bool:
+        return (y >= 0) & (y < self.height) & (x >= 0) & (x < self.width)
+
+    def read(self, image, y: Int32, x: Int32, c, active: Bool) -> Float64:
+        index = UInt32((y * self.width + x) * self.channels + c)
+        return Float64(dr.gather(type(image), image, index, active))
+
+    def masked(self, y: Int32, x: Int32, active: Bool) -> Bool:
+        return active & dr.gather(Bool, self.m, UInt32(y * self.width + x), active)
+
+    def rhs(self, y: Int32, x: Int32, c: Int32, mixed: bool) -> Float64:
+        """Right-hand side for the correction at crop pixel (y, x), channel c (0 off-mask).
+
+        Plain cloning: Σ (t_q - s_q) over the unmasked in-image neighbours q of p. Mixed
+        gradients add, per edge, the guidance minus the source difference it replaces.
+        """
+        here = self.masked(y, x, self.inside(y, x))
+        tp = sp_ = None
+        if mixed:
+            tp, sp_ = self.read(self.t, y, x, c, here), self.read(self.s, y, x, c, here)
+        b = Float64(0)
+        for dy, dx in _STEPS:
+            yq, xq = y + dy, x + dx
+            ok = here & self.inside(yq, xq)
+            tq, sq = self.read(self.t, yq, xq, c, ok), self.read(self.s, yq, xq, c, ok)
+            b += dr.select(ok & ~self.masked(yq, xq, ok), tq - sq, 0.0)
+            if mixed:
+                gt, gs = tp - tq, sp_ - sq
+                b += dr.select(ok & (dr.abs(gt) > dr.abs(gs)), gt - gs, 0.0)
+        return dr.select(here, b, 0.0)
+
+    def compose(self, correction: Float64, normalize: bool, dtype: np.dtype) -> np.ndarray:
+        """``s + c`` on the mask (unit length if ``normalize``), ``t`` elsewhere: (h, w, C).
+
+        ``correction`` is in the crop's natural framed layout (C, h + 2, w + 2).
+        """
+        rows, cols = self.h + 2, self.w + 2
+        p = dr.arange(Int32, self.h * self.w)
+        y, x = _Divisor(self.w)(p)
+        mask = dr.gather(Bool, self.m, UInt32(p))
+        f = []
+        for c in range(self.channels):
+            at = UInt32((c * rows + y + 1) * cols + x + 1)
+            f.append(self.read(self.s, y, x, c, True) + dr.gather(Float64, correction, at))
+        if normalize:
+            length = dr.sqrt(sum(v * v for v in f))
+            scale = dr.select(length > 0, dr.rcp(length), 1.0)
+            f = [v * scale for v in f]
+        kind = Float if dtype == np.float32 else Float64
+        out = dr.zeros(kind, self.h * self.w * self.channels)
+        for c in range(self.channels):
+            index = UInt32(p * self.channels + c)
+            dr.scatter(out, dr.select(mask, kind(f[c]), kind(dr.gather(type(self.t), self.t,
+                                                                          index))), index)
+        dr.eval(out)
+        return out.numpy().reshape(self.h, self.w, self.channels)
+
+
+def _upload(a: np.ndarray):
+    flat = np.ascontiguousarray(a).ravel()
+    return (Float if flat.dtype == np.float32 else Float64)(flat)
+
+
+def _natural_rhs(crop: _Crop, mixed: bool) -> Float64:
+    """The right-hand side in the crop's natural framed layout, for a direct solve."""
+    rows, cols = crop.h + 2, crop.w + 2
+    c, rest = _Divisor(rows * cols)(dr.arange(Int32, crop.channels * rows * cols))
+    y, x = _Divisor(cols)(rest)
+    b = crop.rhs(y - 1, x - 1, c, mixed)
+    dr.eval(b)
+    return b
+
+
+def _sublattice_rhs(crop: _Crop, fine: _Level, mixed: bool) -> list:
+    """The right-hand side straight into the fine level's four sub-lattices."""
+    out = []
+    for k in range(4):
+        c, y, x, real = fine.cells(k)
+        out.append(dr.select(real, crop.rhs(y, x, c, mixed), 0.0))
+    dr.eval(out)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -320,9 +588,13 @@ def _check_image(name: str, image) -> np.ndarray:
                            f"(e.g. {name}.astype(np.float32) / 255 for 8-bit images)")
     if a.ndim not in (2, 3):
         raise PoissonError(f"{name} has shape {a.shape}; expected (H, W) or (H, W, C)")
-    if not np.isfinite(a).all():
-        raise PoissonError(f"{name} contains NaN or infinity; replace them before blending")
     return a
+
+
+def _check_finite(name: str, pixels: np.ndarray) -> None:
+    if not np.isfinite(pixels).all():
+        raise PoissonError(f"{name} contains NaN or infinity where the blend reads it (the "
+                           "mask and the pixels around it); replace them before blending")
 
 
 def _check_mask(mask, shape: tuple[int, int]) -> np.ndarray:
@@ -376,8 +648,8 @@ def poisson_blend(target: np.ndarray, source: np.ndarray, mask: np.ndarray,
        * - ``rtol``
          - Stop once the estimated remaining error is at most ``rtol`` times the data range
            (peak-to-peak of target and source over the mask's bounding box). Measured: the
-           2048² bench ends at 3e-8 of the range with the default; small boxes (at most 48
-           cells across) are solved directly, to float64 round-off.
+           bench ends at 5e-8 (512²) and 2e-7 (2048²) of the range with the default; small
+           boxes (at most 48 cells across) are solved directly, to float64 round-off.
 
     Returns a new array of dtype ``result_type(target, source)``; outside the mask it equals
     ``target`` exactly. Inputs are never modified. Raises :class:`PoissonError` on bad input.
@@ -394,60 +666,28 @@ def poisson_blend(target: np.ndarray, source: np.ndarray, mask: np.ndarray,
     out = t.astype(np.result_type(t, s), copy=True)
 
     # ---------------------------------------------- bounding box, one pixel of boundary around
-    ys, xs = np.nonzero(m)
-    y0, x0 = max(ys.min() - 1, 0), max(xs.min() - 1, 0)
-    y1, x1 = min(ys.max() + 2, m.shape[0]), min(xs.max() + 2, m.shape[1])
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    y0, x0 = max(rows[0] - 1, 0), max(cols[0] - 1, 0)
+    y1, x1 = min(rows[-1] + 2, m.shape[0]), min(cols[-1] + 2, m.shape[1])
     crop = (slice(y0, y1), slice(x0, x1))
-    tb = np.moveaxis(t[crop].reshape(y1 - y0, x1 - x0, -1), -1, 0).astype(np.float64)
-    sb = np.moveaxis(s[crop].reshape(y1 - y0, x1 - x0, -1), -1, 0).astype(np.float64)
-    mb = m[crop]
+    tc, sc, mb = t[crop], s[crop], m[crop]
+    _check_finite("target", tc)
+    _check_finite("source", sc)
     h, w = mb.shape
-    channels = tb.shape[0]
+    channels = 1 if t.ndim == 2 else t.shape[2]
 
-    # ------------------------- pad to a multiple of the coarsening factor with inactive cells
-    factor = 1
-    while -(-max(h, w) // factor) > _COARSEST:
-        factor *= 2
-    shape = tuple(-(-n // factor) * factor for n in (h, w))
-    active = np.zeros(shape, bool)
-    active[:h, :w] = mb
-    yy, xx = np.ogrid[y0 - 1:y0 + shape[0] + 1, x0 - 1:x0 + shape[1] + 1]
+    yy, xx = np.ogrid[y0 - 1:y1 + 1, x0 - 1:x1 + 1]
     framed = (yy >= 0) & (yy < m.shape[0]) & (xx >= 0) & (xx < m.shape[1])
 
-    # ----------------------------- right-hand side for the correction c = f - s, edge by edge
-    # Every neighbour of a masked pixel lies in the crop or outside the image (Neumann: dropped).
-    # Plain cloning: b_p = Σ (t_q - s_q) over the unmasked neighbours q of p.
-    ring = (tb - sb) * ~mb
-    b = np.zeros((channels,) + shape)
-    bb = b[:, :h, :w]
-    bb[:, :, :-1] += ring[:, :, 1:]
-    bb[:, :, 1:] += ring[:, :, :-1]
-    bb[:, :-1] += ring[:, 1:]
-    bb[:, 1:] += ring[:, :-1]
-    if mixed:
-        for axis in (2, 1):
-            lo = (slice(None),) * axis + (slice(None, -1),)
-            hi = (slice(None),) * axis + (slice(1, None),)
-            # Guidance minus the source difference it replaces, where the target's is larger.
-            gs, gt = sb[lo] - sb[hi], tb[lo] - tb[hi]
-            extra = np.where(np.abs(gt) > np.abs(gs), gt - gs, 0.0)
-            bb[lo] += extra
-            bb[hi] -= extra
-    bb *= mb
-
     # ------------------------------------------------------------------------------- solve
-    levels = _hierarchy(active, framed, channels)
+    data = _Crop(tc.reshape(h, w, channels), sc.reshape(h, w, channels), mb)
+    levels = _hierarchy(mb, framed, channels)
     fine = levels[0]
-    tolerance = rtol * max(np.ptp(tb), np.ptp(sb), np.finfo(float).tiny)
+    tolerance = rtol * max(np.ptp(tc), np.ptp(sc), _TINY)
     if isinstance(fine, _Direct):
-        c = _solve(levels, b, tolerance)
+        c = fine.solve(_natural_rhs(data, mixed))
     else:
-        sub = _solve(levels, fine.split(b, np.zeros((channels,) + fine.b.shape[1:])), tolerance)
-        c = fine.merge(sub, b)
-    values = np.moveaxis(c[:, :h, :w] + sb, 0, -1)                          # (h, w, C)
-    if normalize:
-        length = np.linalg.norm(values, axis=-1, keepdims=True)
-        values /= np.where(length > 0, length, 1.0)
-    region = out[crop].reshape(values.shape)          # a view: (H, W) images get C = 1
-    np.copyto(region, values, where=mb[..., None])
+        c = fine.merge(_solve(levels, _sublattice_rhs(data, fine, mixed), tolerance))
+    values = data.compose(c, normalize, out.dtype)
+    out[crop] = values.reshape(out[crop].shape)      # (H, W) images: C = 1
     return out
