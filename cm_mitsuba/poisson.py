@@ -652,7 +652,9 @@ def poisson_blend(target: np.ndarray, source: np.ndarray, mask: np.ndarray,
            boxes (at most 48 cells across) are solved directly, to float64 round-off.
 
     Returns a new array of dtype ``result_type(target, source)``; outside the mask it equals
-    ``target`` exactly. Inputs are never modified. Raises :class:`PoissonError` on bad input.
+    ``target`` exactly. Inputs are never modified. Raises :class:`PoissonError` on bad input,
+    including NaN or infinity where the blend reads (the mask's bounding box and one pixel
+    around it; values elsewhere are copied through untouched).
     """
     t = _check_image("target", target)
     s = _check_image("source", source)

@@ -260,6 +260,17 @@ def test_bad_input_raises_clear_error(case, pattern):
     assert issubclass(PoissonError, ValueError)
 
 
+def test_nan_far_from_the_mask_is_copied_through():
+    t, s = np.zeros((40, 40, 3)), np.ones((40, 40, 3))
+    t[0, 0] = np.nan                            # outside the box the blend reads
+    m = disk(40, 40, 25, 25, 6)
+    got = poisson_blend(t, s, m)
+    assert np.isnan(got[0, 0]).all() and np.isfinite(got[1:, 1:]).all()
+    t[18, 25, 0] = np.inf                       # on the ring around the mask: refused
+    with pytest.raises(PoissonError, match="NaN or infinity"):
+        poisson_blend(t, s, m)
+
+
 def test_integer_zero_one_mask_is_accepted():
     rng = np.random.default_rng(6)
     t, s = rng.random((20, 20, 3)), rng.random((20, 20, 3))
