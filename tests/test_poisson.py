@@ -148,6 +148,20 @@ def test_manufactured_solution_on_multigrid_path():
     assert np.max(np.abs(got - u)) / np.max(np.abs(u)) <= 1e-6
 
 
+@pytest.mark.parametrize("channels", [1, 2, 4])
+def test_multigrid_path_any_channel_count(channels):
+    """Channels share each kernel as blocks of rows: 1 (also as a 2-D image), 2 and 4."""
+    rng = np.random.default_rng(3)
+    h, w = 120, 140
+    m = disk(h, w, 60, 70, 50) | disk(h, w, 0, 0, 25)          # the second one touches a corner
+    t, s = rng.random((h, w, channels)), rng.random((h, w, channels))
+    ref = reference_blend(t, s, m)
+    assert np.max(np.abs(poisson_blend(t, s, m) - ref)) <= 1e-6
+    if channels == 1:
+        np.testing.assert_array_equal(poisson_blend(t[..., 0], s[..., 0], m),
+                                      poisson_blend(t, s, m)[..., 0])
+
+
 def test_grey_and_float32_images():
     rng = np.random.default_rng(2)
     t, s = rng.random((30, 40)).astype(np.float32), rng.random((30, 40)).astype(np.float32)
