@@ -22,6 +22,17 @@ class InputError(ValueError):
     """A file given to cm_mitsuba cannot be used; the message says why and what to do."""
 
 
+def existing_file(path: str | os.PathLike, what: str, kind: str, suffixes: tuple[str, ...]) -> Path:
+    """``path`` as a Path, checked to name a file with one of ``suffixes``; else InputError."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found: {path}")
+    if path.suffix.lower() not in suffixes:
+        raise InputError(f"unsupported {kind} format {path.suffix!r} for {path.name}: "
+                         f"use one of {', '.join(suffixes)}")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
     """Yield a temporary path next to ``path``; move it into place only on success."""
@@ -137,12 +148,7 @@ def load_mesh(path: str | os.PathLike):
 
     from .objects import TexturedMesh
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"mesh file not found: {path}")
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise InputError(f"unsupported mesh format {path.suffix!r} for {path.name}: "
-                         f"use one of {', '.join(MESH_SUFFIXES)}")
+    path = existing_file(path, "mesh file", "mesh", MESH_SUFFIXES)
     if path.suffix.lower() == ".obj":
         _check_obj_textures(path)
     try:

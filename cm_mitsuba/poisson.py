@@ -134,6 +134,7 @@ class _Level:
         self.natural_by_block = _Divisor((big_h + 2) * (big_w + 2))
         self.natural_by_row = _Divisor(big_w + 2)
         self._inverse, self._shift, self._cells, self._natural = {}, {}, {}, {}
+        self._channel = None
 
     def __repr__(self) -> str:
         return f"_Level(sub-lattices={self.h}x{self.w}, channels={self.channels})"
@@ -250,7 +251,9 @@ class _Level:
     # -------------------------------------------------------------------- per-channel algebra
     def per_channel(self, values: Float) -> Float:
         """Per-channel scalars (a C-lane array, left on the device) broadcast to the cells."""
-        return dr.gather(Float, values, _lane_channel(self.size, self.channel_ends))
+        if self._channel is None:        # lazy and traced once: every CG step uses it
+            self._channel = _lane_channel(self.size, self.channel_ends)
+        return dr.gather(Float, values, self._channel)
 
     def channel_sum(self, products: Float) -> Float:
         """Per-channel sums of an evaluated cell array (C lanes)."""

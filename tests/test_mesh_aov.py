@@ -10,6 +10,7 @@ from scipy import ndimage
 
 from cm_mitsuba.mesh import to_mitsuba, vertex_normals
 from cm_mitsuba.plugins.mesh_aov import split_aovs
+from xml_scenes import sensor_xml
 
 RES = 48
 EYE = np.array([0.3, 0.2, 4.0])
@@ -133,16 +134,9 @@ def write_ply(path, v: np.ndarray, f: np.ndarray, vertex_mask: np.ndarray) -> No
 def test_xml_scene_with_ply_mask(tmp_path, truth):
     v, f = icosphere()
     write_ply(tmp_path / "sphere.ply", v, f, (v[:, 0] > 0).astype(float))
-    o = ", ".join(map(str, EYE))
     (tmp_path / "scene.xml").write_text(f"""<scene version="3.0.0">
     <integrator type="cm_mesh_aov"><string name="mask_attribute" value="vertex_mask"/></integrator>
-    <sensor type="perspective">
-        <float name="fov" value="{FOV}"/>
-        <transform name="to_world"><lookat origin="{o}" target="0, 0, 0" up="0, 1, 0"/></transform>
-        <sampler type="stratified"><integer name="sample_count" value="16"/></sampler>
-        <film type="hdrfilm"><integer name="width" value="{RES}"/><integer name="height" value="{RES}"/>
-            <rfilter type="box"/></film>
-    </sensor>
+    {sensor_xml(EYE, FOV, RES, "stratified", 16)}
     <shape type="ply"><string name="filename" value="{tmp_path / 'sphere.ply'}"/></shape>
 </scene>""")
     scene = mi.load_file(str(tmp_path / "scene.xml"))

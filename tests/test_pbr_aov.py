@@ -9,6 +9,7 @@ import trimesh
 
 from cm_mitsuba.mesh import to_mitsuba, vertex_normals
 from cm_mitsuba.plugins.mesh_aov import split_aovs
+from xml_scenes import sensor_xml
 
 RES = 32
 RED, BLUE = [0.9, 0.1, 0.05], [0.05, 0.2, 0.8]
@@ -75,13 +76,7 @@ def test_xml_scene(tmp_path):
     two_colour_bitmap().write(str(tmp_path / "tex.exr"))
     (tmp_path / "scene.xml").write_text(f"""<scene version="3.0.0">
     <integrator type="cm_pbr"><integer name="max_depth" value="2"/></integrator>
-    <sensor type="perspective">
-        <float name="fov" value="40"/>
-        <transform name="to_world"><lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>
-        <sampler type="independent"><integer name="sample_count" value="4"/></sampler>
-        <film type="hdrfilm"><integer name="width" value="{RES}"/><integer name="height" value="{RES}"/>
-            <rfilter type="box"/></film>
-    </sensor>
+    {sensor_xml((0, 0, 4), 40, RES, spp=4)}
     <shape type="rectangle">
         <transform name="to_world"><scale value="2"/></transform>
         <bsdf type="principled">

@@ -11,6 +11,7 @@ from scipy.ndimage import binary_erosion
 
 from cm_mitsuba.sdfgrid import SDFGrid, eikonal_loss
 from cm_mitsuba.plugins.sdf_normal import SDFNormalIntegrator, integrator_dict, outputs
+from xml_scenes import sensor_xml
 
 KEY = "integrator.grid"
 
@@ -193,13 +194,7 @@ def test_dict_and_xml_forms_render_the_same(tmp_path):
         (tmp_path / "scene.xml").write_text(textwrap.dedent(f"""\
             <scene version="3.0.0">
               <integrator type="cm_sdf_normal">{integrator}</integrator>
-              <sensor type="perspective">
-                <float name="fov" value="45"/>
-                <transform name="to_world"><lookat origin="0.3, 2, 2.6" target="0, 0, 0" up="0, 1, 0"/></transform>
-                <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="32"/>
-                  <rfilter type="box"/></film>
-                <sampler type="independent"><integer name="sample_count" value="1"/></sampler>
-              </sensor>
+              {sensor_xml((0.3, 2, 2.6), 45, 32)}
             </scene>"""))
         xml_img = outputs(mi.render(mi.load_file(str(tmp_path / "scene.xml")), seed=0))
         for key, value in dict_img.items():

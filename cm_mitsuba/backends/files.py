@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import IMAGE_SUFFIXES, InputError, load_mesh, read_image
+from ..io import IMAGE_SUFFIXES, InputError, existing_file, load_mesh, read_image
 from ..objects import TexturedMesh
 from ..render import to_srgb
 from ..spec import EditSpec, SpecError
@@ -31,12 +31,7 @@ def read_edited_image(path, width: int, height: int) -> np.ndarray:
     PNG, JPEG and TIFF are taken as sRGB, EXR and HDR as linear (and converted); alpha is
     dropped.  Raises :class:`InputError` for a missing, unreadable or wrongly sized file.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"edited image not found: {path}")
-    if path.suffix.lower() not in IMAGE_SUFFIXES:
-        raise InputError(f"unsupported image format {path.suffix!r} for {path.name}: use one of "
-                         f"{', '.join(IMAGE_SUFFIXES)}")
+    path = existing_file(path, "edited image", "image", IMAGE_SUFFIXES)
     img = as_rgb(read_image(path), str(path))
     if img.shape[:2] != (height, width):
         raise InputError(f"edited image {path.name} is {img.shape[1]}x{img.shape[0]} but the reference camera is "
