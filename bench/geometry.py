@@ -36,7 +36,7 @@ def main() -> None:
     boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, "union",
                                    BlendConfig(iterations=args.iterations, progress=False))
     total = time.perf_counter() - t0
-    report = geometry_report(boolean, blend, edit.reference, edit.original[0])
+    report = geometry_report(boolean, blend, edit.reference, edit.original)
     per_it = blend.timings["loop"] / max(blend.iterations_run, 1)
     print(f"{args.iterations} iterations: {total:.1f} s total, {1e3 * per_it:.1f} ms/iteration "
           f"(setup {blend.timings['setup']:.1f} s), band {int(blend.band_mask.sum())} vertices")

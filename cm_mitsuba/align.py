@@ -29,10 +29,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from .errors import BadInput
 from .mesh import checked_arrays
 
 
-class AlignmentError(ValueError):
+class AlignmentError(BadInput):
     """Bad input to the alignment, or an alignment that leaves the meshes apart."""
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -103,17 +104,26 @@ def edit(args: argparse.Namespace) -> dict:
 
 
 def fuse(args: argparse.Namespace) -> dict:
-    from .boolean import clean_mesh
+    from .boolean import clean_mesh, orient_outward
+    from .errors import InvalidResult
     from .geometry_blend import BlendConfig, fuse_geometry
-    from .geometry_outputs import save_geometry_outputs
+    from .geometry_outputs import rejection_message, save_geometry_outputs
 
     meshes = [load_mesh(p) for p in (args.original, args.region, args.reference)]
     original, region, reference = (clean_mesh(m.vertices, m.faces) for m in meshes)
+    f_ref, flipped = orient_outward(*reference)
+    reference = (reference[0], f_ref)
     if args.iterations < 0:
         raise InputError("--iterations must be >= 0")
     cfg = BlendConfig(iterations=args.iterations, progress=not args.quiet, seed=args.seed)
     boolean, blend = fuse_geometry(original, region, reference, args.operation, cfg)
-    report = save_geometry_outputs(args.out, boolean, blend, reference, original[0])
+    report = save_geometry_outputs(args.out, boolean, blend, reference, original)
+    if flipped:
+        report["notes"].insert(0, f"reference: re-oriented {flipped} of {len(f_ref)} faces that were wound inward")
+    for note in report["notes"]:
+        print(f"fuse: note: {note}", file=sys.stderr)
+    if blend.rejected:
+        raise InvalidResult(rejection_message(report))
     if not args.json:
         f, b = report["fused"], report["boolean"]
         print(f"fuse: seam dihedral max {b['dihedral_seam_max']:.1f}° -> {f['dihedral_seam_max']:.1f}°, "

@@ -189,7 +189,8 @@ def _field_values(field, points: np.ndarray) -> np.ndarray:
     return values
 
 
-def bake_new_region(vertices, faces_new, field, texture_size: int = 1024, padding: int = 4) -> BakedAtlas:
+def bake_new_region(vertices, faces_new, field, texture_size: int = 1024, padding: int = 4,
+                    max_size: int | None = None) -> BakedAtlas:
     """UV charts for the faces ``faces_new`` (xatlas) and ``field`` baked into a texture_size² atlas.
 
     ============  ================================================================
@@ -198,6 +199,8 @@ def bake_new_region(vertices, faces_new, field, texture_size: int = 1024, paddin
     field         callable (N,3) float64 -> (N,C), C = 3 or 5, finite values
     texture_size  side of the square atlas in texels
     padding       gutter texels between charts; also the rings the bake is dilated by
+    max_size      if the charts do not fit, the atlas doubles up to this side before
+                  :class:`AtlasTooSmallError` (default: ``texture_size``, no growth)
     ============  ================================================================
 
     Every texel whose centre lies in a chart triangle holds ``field`` at that texel's 3D
@@ -213,7 +216,14 @@ def bake_new_region(vertices, faces_new, field, texture_size: int = 1024, paddin
         raise TextureDataError(f"padding must be an integer in [0, {texture_size // 4}), got {padding!r}")
     used, compact = np.unique(f, return_inverse=True)
     sub_v, sub_f = v[used], compact.reshape(-1, 3)
-    tri, charts = _xatlas_charts(sub_v, sub_f, texture_size, padding)
+    while True:  # a dense region can need more texels than asked for: grow the atlas rather than fail
+        try:
+            tri, charts = _xatlas_charts(sub_v, sub_f, texture_size, padding)
+            break
+        except AtlasTooSmallError:
+            if 2 * texture_size > (max_size or texture_size):
+                raise
+            texture_size *= 2
 
     # ---------------- rasterise the charts and evaluate the field ----------------
     tid, face, bary, inside = _rasterise(tri, texture_size)
@@ -278,7 +288,8 @@ def _preserved_part(v, f, regions: TextureRegions, original: TexturedMesh, bake_
         mr, rough, metal = _metallic_roughness_of(original)
         return _Part("preserved", faces, uv, original.texture, mr, rough, metal, from_source=True)
     if original.vertex_colors is not None:
-        baked = bake_new_region(v, faces, lambda p: transfer_colors(p, original, pbr=True), bake_size)
+        baked = bake_new_region(v, faces, lambda p: transfer_colors(p, original, pbr=True), bake_size,
+                                max_size=4 * bake_size)
         img = baked.image
         mr = np.concatenate([np.zeros_like(img[..., :1]), img[..., 3:5]], axis=2)
         return _Part("preserved", faces, baked.uv, img[..., :3], mr)

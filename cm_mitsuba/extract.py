@@ -34,13 +34,14 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from skimage import measure
 
+from .errors import BadInput
 from .boolean import clean_mesh, mesh_defects, signed_volume
 from .mesh import vertex_normals
 
 OPERATIONS = ("insert", "delete")
 
 
-class ExtractionError(ValueError):
+class ExtractionError(BadInput):
     """Bad input to the extraction, or nothing to extract."""
 
 

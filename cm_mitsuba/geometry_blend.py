@@ -16,19 +16,20 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import drjit as dr
 import mitsuba as mi
 from scipy.spatial import cKDTree
 
-from .boolean import (ORIGINAL, BooleanResult, boolean_merge, refine_mesh, self_intersecting_face_pairs,
-                      validate_mesh)
+from .boolean import (ORIGINAL, BooleanResult, MeshDefectError, boolean_merge, new_defects, refine_mesh,
+                      self_intersecting_face_pairs)
 from .cameras import View, rig
-from .mesh import vertex_normals
+from .errors import InvalidResult
+from .mesh import checked_arrays, vertex_normals
 from .poisson import poisson_blend
-from .region import IntersectionRegions, intersection_regions
+from .region import EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .render import render_mesh_pass
 from .remesh import edge_lengths, project_to_sdf, remesh_band
 from .sdfgrid import SDFGrid
@@ -94,11 +95,18 @@ class BlendResult:
     seconds: float = 0.0
     interrupted: bool = False
     timings: dict = field(default_factory=dict)
+    rejected: list[str] = field(default_factory=list)   # why the blended mesh was not used (see fuse_geometry)
+    attempts: list[dict] = field(default_factory=list)  # each try of fuse_geometry: settings changed, defects
 
     def __repr__(self) -> str:
         return (f"BlendResult(vertices={len(self.vertices)}, faces={len(self.faces)}, "
                 f"band={int(self.band_mask.sum())}, iterations={self.iterations_run}, {self.seconds:.1f} s"
-                f"{', interrupted' if self.interrupted else ''})")
+                f"{', interrupted' if self.interrupted else ''}{', REJECTED' if self.rejected else ''})")
+
+    def rejected_for(self, boolean: BooleanResult, reasons: list[str]) -> "BlendResult":
+        """This result with the Boolean's mesh in place of the blended one, and why."""
+        return replace(self, vertices=boolean.vertices, faces=boolean.faces, band_mask=self.boolean_free.copy(),
+                       rejected=list(reasons))
 
 
 # ----------------------------------------------------------------- rendering
@@ -244,11 +252,16 @@ def folded_faces(vertices: np.ndarray, faces: np.ndarray, grad, min_cos: float =
 
 
 def untangle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, sdf, grad, rounds: int = 20) -> np.ndarray:
-    """Move free vertices of folded or self-intersecting faces to their 1-ring centroid, re-projected.
+    """Move free vertices of folded or self-intersecting faces until there are none.
 
     Tangential relaxation next to the frozen ring can push a vertex past its
     neighbours while it stays on the level set: the surface is then folded
-    although every vertex lies on it (or two sheets of the band cross).
+    although every vertex lies on it (or two sheets of the band cross). First each
+    such vertex goes to its 1-ring centroid, re-projected onto the level set; where
+    that does not settle (a rounded sharp rim of the SDF can keep folding the mesh
+    back), the faces around what is left are smoothed without re-projection, over
+    a neighbourhood that grows until the surface is clean: a slightly smoothed
+    patch is better than a folded one.
     """
     v = vertices.copy()
     in_band = free[faces].any(axis=1)
@@ -261,22 +274,40 @@ def untangle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, sdf, gra
     centre = v[faces].mean(axis=1)
     near = ~in_band & np.all((centre > lo - pad) & (centre < hi + pad), axis=1)
     checked = np.concatenate([f, faces[near]])
-    for k in range(rounds):
+
+    def bad_faces() -> np.ndarray:
         bad = folded_faces(v, f, grad)
-        if not bad.any():
-            pairs = self_intersecting_face_pairs(v, checked)
-            pairs = pairs[(pairs < len(f)).any(axis=1)]
-            if len(pairs) == 0:
-                break
-            hit = pairs.ravel()
-            bad[hit[hit < len(f)]] = True
+        if bad.any():   # folds first: the (slower) intersection test only once they are gone
+            return bad
+        pairs = self_intersecting_face_pairs(v, checked)
+        hit = pairs[(pairs < len(f)).any(axis=1)].ravel()
+        bad[hit[hit < len(f)]] = True
+        return bad
+
+    def centroids(moving: np.ndarray) -> np.ndarray:
+        total = np.zeros_like(v)
+        np.add.at(total, edges[:, 0], v[edges[:, 1]])
+        return total[moving] / count[moving, None]
+
+    bad = bad_faces()
+    for _ in range(rounds):
         moving = np.unique(f[bad].ravel())
         moving = moving[free[moving]]
         if len(moving) == 0:
+            return v
+        v[moving] = project_to_sdf(centroids(moving), sdf, grad, steps=4)
+        bad = bad_faces()
+    for ring in range(1, 6):
+        if not bad.any():
             break
-        total = np.zeros_like(v)
-        np.add.at(total, edges[:, 0], v[edges[:, 1]])
-        v[moving] = project_to_sdf(total[moving] / count[moving, None], sdf, grad, steps=4)
+        region = np.zeros(len(v), bool)
+        region[f[bad].ravel()] = True
+        for _ in range(ring):
+            region[f[region[f].any(axis=1)].ravel()] = True
+        moving = np.flatnonzero(region & free)
+        for _ in range(10):
+            v[moving] = centroids(moving)
+        bad = bad_faces()
     return v
 
 
@@ -415,11 +446,43 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
 
     ``region`` is M_r, or ``(cut, new)`` for ``operation='replace'``; ``check_region=False``
     skips its self-intersection check (see :func:`~cm_mitsuba.boolean.boolean_merge`).
+
+    Fails closed: a blended mesh with new defects (:func:`~cm_mitsuba.boolean.new_defects`)
+    is made again with safer settings (:func:`retry_settings`); if every try fails, the
+    Boolean's mesh takes its place and ``BlendResult.rejected`` says why (callers write the
+    outputs and then report the failure); ``BlendResult.attempts`` lists the tries. If the
+    Boolean itself is invalid, raises :class:`~cm_mitsuba.errors.InvalidResult`.
     """
-    validate_mesh(*original, "original")  # before measuring it: empty or NaN meshes get a clear error
-    edge = float(np.median(edge_lengths(*original)))
+    # before measuring it: empty or NaN meshes get a clear error (defects are judged by the Boolean)
+    v_o, f_o = checked_arrays(*original, "original", MeshDefectError)
+    edge = float(np.median(edge_lengths(v_o, f_o)))
     parts = region if operation == "replace" else (region,)
     refined = tuple(refine_mesh(*part, max_edge=edge) for part in parts)
-    boolean = boolean_merge(original, refined if operation == "replace" else refined[0], operation,
+    boolean = boolean_merge((v_o, f_o), refined if operation == "replace" else refined[0], operation,
                             check_region_self_intersections=check_region)
-    return boolean, blend_geometry(boolean, *reference, config)
+    boolean_defects = new_defects(boolean.vertices, boolean.faces, v_o, f_o)
+    if boolean_defects:
+        raise InvalidResult("the Boolean of the original and the edited region is not a valid solid ("
+                            + "; ".join(boolean_defects) + "); check the edited region (regions.ply) for "
+                            "self-intersections or thin slivers")
+    diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
+    attempts = []
+    for changes in retry_settings(config or BlendConfig(), diag):
+        blend = blend_geometry(boolean, *reference, replace(config or BlendConfig(), **changes))
+        defects = new_defects(blend.vertices, blend.faces, v_o, f_o)
+        attempts.append({"settings": changes, "defects": defects})
+        if not defects or blend.interrupted:
+            break
+    blend.attempts = attempts
+    return boolean, (blend.rejected_for(boolean, defects) if defects else blend)
+
+
+def retry_settings(config: BlendConfig, diagonal: float) -> list[dict]:
+    """The settings :func:`fuse_geometry` tries in turn: as given, then safer ones (a finer grid
+    and smaller steps; then a narrower band, smaller steps and more remeshing)."""
+    eps1 = config.eps1 if config.eps1 is not None else EPS1_FRACTION * diagonal
+    return [{},
+            {"grid_resolution": min(128, int(round(1.5 * config.grid_resolution))),
+             "learning_rate": 0.5 * config.learning_rate},
+            {"eps1": 0.6 * eps1, "learning_rate": 0.5 * config.learning_rate,
+             "remesh_iterations": config.remesh_iterations + 2}]

@@ -9,9 +9,10 @@ import mitsuba as mi
 
 from .boolean import BooleanResult
 from .geometry_blend import BlendResult
-from .io import write_image, write_json, write_mesh
+from .io import write_image, write_json, write_mesh, write_npy
 from .metrics import seam_metrics
 from .plugins.sdf_normal import integrator_dict
+from .mesh import verbatim_faces
 from .region import submesh
 from .render import normal_to_rgb
 from .sdfgrid import SDFGrid
@@ -27,28 +28,38 @@ def render_sdf_normals(grid: SDFGrid, view) -> tuple[np.ndarray, np.ndarray]:
 
 
 def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple[np.ndarray, np.ndarray],
-                    original_vertices: np.ndarray | None = None, seed: int = 0) -> dict:
+                    original: tuple[np.ndarray, np.ndarray] | None = None, seed: int = 0) -> dict:
     """Seam metrics of the fused mesh and, on the same band, of the plain Boolean result."""
     ref = submesh(*reference, blend.regions.e_in_faces)
+    v_o = None if original is None else original[0]
     diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
     common = dict(seam_points=boolean.seam_points, seam_radius=0.02 * diag, seed=seed)
     fused = seam_metrics(blend.vertices, blend.faces, blend.band_mask, ref.vertices, ref.faces,
-                         boolean_vertices=boolean.vertices, original_vertices=original_vertices, **common)
+                         boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
     plain = seam_metrics(boolean.vertices, boolean.faces, blend.boolean_free, ref.vertices, ref.faces,
-                         boolean_vertices=boolean.vertices, original_vertices=original_vertices, **common)
-    return {"fused": fused, "boolean": plain, "iterations": blend.iterations_run,
+                         boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
+    if original is not None:
+        for name, (v, f) in (("fused", (blend.vertices, blend.faces)), ("boolean", (boolean.vertices, boolean.faces))):
+            match = verbatim_faces(v, f, *original)[0]
+            report = fused if name == "fused" else plain
+            report["original_faces"] = len(original[1])
+            report["original_faces_verbatim"] = int(np.unique(match[match >= 0]).size)
+    return {"fused": fused, "boolean": plain, "output": "boolean" if blend.rejected else "blend",
+            "rejected": blend.rejected, "attempts": blend.attempts, "notes": list(boolean.notes),
+            "iterations": blend.iterations_run,
             "seconds": blend.seconds, "interrupted": blend.interrupted, "timings": blend.timings,
             "eps0": blend.regions.eps0, "eps1": blend.regions.eps1}
 
 
 def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendResult,
-                          reference: tuple[np.ndarray, np.ndarray], original_vertices: np.ndarray | None = None,
+                          reference: tuple[np.ndarray, np.ndarray], original: tuple[np.ndarray, np.ndarray] | None = None,
                           views: int | None = None) -> dict:
     """Write fused.{ply,obj,glb}, boolean.ply, band.npy, per-view images, loss_curve.png, geometry.json."""
     out = Path(out)
     files = [write_mesh(out / f"fused.{ext}", blend.vertices, blend.faces) for ext in ("ply", "obj", "glb")]
     files.append(write_mesh(out / "boolean.ply", boolean.vertices, boolean.faces))
-    np.save(out / "band.npy", blend.band_mask)
+    files.append(write_npy(out / "band.npy", blend.band_mask))
+    files.append(write_npy(out / "seam_points.npy", boolean.seam_points))
     for k, t in enumerate(blend.targets[:views]):
         n_hat, cov = render_sdf_normals(blend.grid, t.view)
         images = {"n_t": normal_to_rgb(t.n_t), "n_e": normal_to_rgb(t.n_e), "n_p": normal_to_rgb(t.n_p),
@@ -57,7 +68,7 @@ def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendR
             files.append(write_image(out / "views" / f"view{k}_{name}.png", img))
     if blend.losses:
         files.append(write_loss_curve(out / "loss_curve.png", blend.losses))
-    report = geometry_report(boolean, blend, reference, original_vertices)
+    report = geometry_report(boolean, blend, reference, original)
     report["files"] = [str(f) for f in files]
     files.append(write_json(out / "geometry.json", report))
     return report
@@ -86,3 +97,12 @@ def write_loss_curve(path: Path, losses: list[float]) -> Path:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     return path
+
+
+def rejection_message(report: dict) -> str:
+    """The one line a caller raises when the blended mesh was rejected (see ``fuse_geometry``)."""
+    tries = len(report.get("attempts") or [None])
+    return (f"geometry blending produced an invalid mesh ({'; '.join(report['rejected'])}"
+            f"{f', in all {tries} tries' if tries > 1 else ''}); the plain Boolean result was written as "
+            "fused.* instead. Try more iterations or a finer grid (fusion.geometry.grid_resolution), or move "
+            "the edit away from thin parts")

@@ -14,11 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import BadInput
+
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".hdr")
 
 
-class InputError(ValueError):
+class InputError(BadInput):
     """A file given to cm_mitsuba cannot be used; the message says why and what to do."""
 
 
@@ -59,6 +61,14 @@ def write_json(path: str | os.PathLike, data: dict) -> Path:
     """Write ``data`` as indented JSON, atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    return Path(path)
+
+
+def write_npy(path: str | os.PathLike, array: np.ndarray) -> Path:
+    """Write one numpy array as ``.npy``, atomically."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(array))
     return Path(path)
 
 

@@ -77,3 +77,55 @@ def checked_arrays(vertices, faces, name: str, error: type[Exception] = ValueErr
     if not np.isfinite(v[np.unique(f)]).all():
         raise error(f"{name}: vertices contain NaN or inf; clean the mesh first")
     return v, f
+
+
+def _canonical_rotation(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each triplet rotated to its lexicographically smallest rotation, and the shift ``r`` used
+    (``canonical[j] = ids[(j + r) % 3]``). Rotations keep the winding; a flipped face differs."""
+    rots = np.stack([np.roll(ids, -r, axis=1) for r in range(3)], axis=1)   # (F,3 rotations,3)
+    best = np.zeros(len(ids), np.int64)
+    for r in (1, 2):
+        cand, cur = rots[:, r], rots[np.arange(len(ids)), best]
+        diff = cand != cur
+        first = np.argmax(diff, axis=1)
+        rows = np.arange(len(ids))
+        smaller = diff.any(axis=1) & (cand[rows, first] < cur[rows, first])
+        best[smaller] = r
+    return rots[np.arange(len(ids)), best], best
+
+
+def position_ids(*vertex_arrays: np.ndarray) -> list[np.ndarray]:
+    """One integer id per distinct position over all the arrays, from the exact float64 bits
+    (``-0.0`` counts as ``0.0``): equal ids mean bit-identical coordinates."""
+    stacked = np.vstack([np.asarray(v, np.float64).reshape(-1, 3) for v in vertex_arrays]) + 0.0
+    _, ids = np.unique(np.ascontiguousarray(stacked).view(np.uint64), axis=0, return_inverse=True)
+    ids = ids.reshape(-1)
+    bounds = np.cumsum([0] + [len(np.asarray(v).reshape(-1, 3)) for v in vertex_arrays])
+    return [ids[bounds[k]:bounds[k + 1]] for k in range(len(vertex_arrays))]
+
+
+def verbatim_faces(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.ndarray,
+                   original_faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which faces of a mesh are exact copies of faces of an original: ``(match (F,), corner_map (F,3))``.
+
+    A face matches when its three corner positions equal, bit for bit, the corners of an
+    original face in the same cyclic order (``match`` is that face's index, -1 if none;
+    the first of duplicate original faces wins). Corner k of face i is corner
+    ``corner_map[i, k]`` of the original face. Positions are compared, not indices, so
+    vertex splits (UV seams) and re-indexing do not matter; a flipped face or a vertex
+    moved by one ulp does not match.
+    """
+    v_t, f_t = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    v_o, f_o = np.asarray(original_vertices, np.float64), np.asarray(original_faces, np.int64)
+    id_t, id_o = position_ids(v_t, v_o)
+    key_t, rot_t = _canonical_rotation(id_t[f_t])
+    key_o, rot_o = _canonical_rotation(id_o[f_o])
+    _, key_id = np.unique(np.vstack([key_o, key_t]), axis=0, return_inverse=True)
+    key_id = key_id.reshape(-1)
+    first = np.full(key_id.max() + 1 if len(key_id) else 0, -1, np.int64)
+    first[key_id[:len(f_o)][::-1]] = np.arange(len(f_o))[::-1]      # duplicates: the first original face wins
+    match = first[key_id[len(f_o):]]
+    k = np.arange(3)[None, :]
+    corner_map = ((k - rot_t[:, None]) % 3 + rot_o[np.maximum(match, 0), None]) % 3
+    corner_map[match < 0] = -1
+    return match, corner_map

@@ -15,10 +15,11 @@ import numpy as np
 from . import cameras, objects
 from .align import align_similarity
 from .backends import make_editor, make_lifter, reference_view
-from .boolean import clean_mesh
+from .boolean import clean_mesh, orient_outward
+from .errors import InvalidResult
 from .extract import extract_region
 from .geometry_blend import BlendConfig, fuse_geometry
-from .geometry_outputs import save_geometry_outputs
+from .geometry_outputs import rejection_message, save_geometry_outputs
 from .io import load_object, write_image, write_json, write_mesh
 from .render import camera_from_scene, mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
 from .spec import EditSpec
@@ -102,6 +103,8 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     t0 = time.perf_counter()
     v_o, f_o = clean_mesh(original.vertices, original.faces)
     v_e, f_e = clean_mesh(generated.vertices, generated.faces)
+    f_e, flipped = orient_outward(v_e, f_e)
+    notes = [f"reference: re-oriented {flipped} of {len(f_e)} faces that were wound inward"] if flipped else []
     colors_e = _colors_on(generated, v_e)
     # colours break the ties of symmetric bodies (a cube fits itself 24 ways)
     alignment = align_similarity(v_e, f_e, v_o, f_o, seed=spec.seed, source_colors=colors_e,
@@ -109,7 +112,7 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     aligned = alignment.apply(v_e)
     files.append(str(write_mesh(out / "aligned.ply", aligned, f_e)))
     stage("align", t0, scale=alignment.scale, rms=alignment.rms, inliers=alignment.inlier_fraction,
-          matrix=alignment.matrix.tolist())
+          matrix=alignment.matrix.tolist(), notes=notes)
 
     # ----------------------------------------------------------- extract
     t0 = time.perf_counter()
@@ -125,11 +128,13 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     t0 = time.perf_counter()
     cfg = BlendConfig(progress=progress, seed=spec.seed, **_blend_options(spec, fast))
     boolean, blend = fuse_geometry((v_o, f_o), region, (aligned, f_e), boolean_op, cfg, check_region=False)
-    geometry = save_geometry_outputs(out / "geometry", boolean, blend, (aligned, f_e), v_o,
+    geometry = save_geometry_outputs(out / "geometry", boolean, blend, (aligned, f_e), (v_o, f_o),
                                      views=2 if fast else 4)
     stage("geometry", t0, **{k: geometry["fused"][k] for k in ("dihedral_seam_max", "step_max_rel", "watertight",
-                                                             "self_intersecting_pairs")},
-          boolean_dihedral_seam_max=geometry["boolean"]["dihedral_seam_max"])
+                                                             "self_intersecting_pairs", "original_faces",
+                                                             "original_faces_verbatim")},
+          boolean_dihedral_seam_max=geometry["boolean"]["dihedral_seam_max"],
+          **{k: geometry[k] for k in ("output", "rejected", "attempts", "notes")})
 
     # ------------------------------------------------------- fuse: texture
     t0 = time.perf_counter()
@@ -147,6 +152,8 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     files.extend(_pictures(out, original, fused, boolean, blend, spec, spp))
     files.append(str(write_summary(out)))
     stage("pictures", t0)
+    if blend.rejected:
+        raise InvalidResult(rejection_message(geometry))
 
 
 def _colors_on(generated: objects.TexturedMesh, welded: np.ndarray) -> np.ndarray:

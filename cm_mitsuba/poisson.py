@@ -32,6 +32,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 from drjit.llvm import Bool, Float, Float64, Int32, UInt8, UInt32
 
+from .errors import BadInput
+
 __all__ = ["PoissonError", "poisson_blend"]
 
 _DIRECT = 48            # boxes at most this many cells across: sparse LU, no multigrid
@@ -53,7 +55,7 @@ _TINY = np.finfo(float).tiny
 _TINY32 = 1e-30
 
 
-class PoissonError(ValueError):
+class PoissonError(BadInput):
     """Bad input to :func:`poisson_blend`; the message names the problem and the fix."""
 
 

@@ -26,13 +26,14 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 from skimage import measure
 
+from .errors import BadInput
 from . import objects
 from .mesh import checked_arrays, vertex_normals
 
 Mesh = tuple[np.ndarray, np.ndarray]
 
 
-class ProceduralError(ValueError):
+class ProceduralError(BadInput):
     """Bad input to a procedural edit (open, empty, non-finite mesh, impossible placement)."""
 
 
@@ -177,7 +178,7 @@ def surface_point(vertices, faces, direction=None, seed: int = 0) -> SurfacePoin
 # Primitives: analytic signed distances and closed meshes in a local frame (z = normal)
 # ----------------------------------------------------------------------------------------
 
-KINDS = ("cylinder", "cone", "sphere", "handle")
+KINDS = ("cylinder", "cone", "sphere", "box", "handle")
 MAX_OFFSET_FRAC = 0.02  # largest |offset_frac| mismatched() supports (the grids' exact band)
 
 
@@ -226,6 +227,10 @@ class Primitive:
         if self.kind == "sphere":
             r = (self.height + self.sink) / 2
             return np.linalg.norm(q - [0, 0, self.height - r], axis=1) - r
+        if self.kind == "box":
+            half = np.array([self.radius, self.radius, (self.height + self.sink) / 2])
+            d = np.abs(q - [0, 0, (self.height - self.sink) / 2]) - half
+            return np.linalg.norm(np.maximum(d, 0), axis=1) + np.minimum(d.max(axis=1), 0)
         # Handle: distance to a circular arc in the (t, n) plane, minus the tube radius.
         x, y, zc = q[:, 0], q[:, 1], q[:, 2] + self.sink
         on_arc = np.abs(np.arctan2(zc, x) + np.pi / 2) >= np.pi / 2 - self.arc
@@ -237,9 +242,12 @@ class Primitive:
 
     def anchor_points(self) -> np.ndarray:
         """Points that must lie inside the body (base rim / handle ends) for a clean union."""
-        if self.kind in ("cylinder", "cone"):
+        if self.kind in ("cylinder", "cone", "box"):
             a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
-            rim = np.stack([self.radius * np.cos(a), self.radius * np.sin(a), np.full(12, -self.sink)], 1)
+            reach = self.radius * (np.sqrt(2.0) if self.kind == "box" else 1.0)   # a box's base corners
+            if self.kind == "box":
+                a = a[::3] + np.pi / 4
+            rim = np.stack([reach * np.cos(a), reach * np.sin(a), np.full(len(a), -self.sink)], 1)
             return self.world(np.vstack([rim, [0, 0, -self.sink]]))
         if self.kind == "sphere":
             return self.world(np.array([[0, 0, -self.sink]]))
@@ -248,7 +256,7 @@ class Primitive:
 
     def tip_points(self) -> np.ndarray:
         """Points on the outermost part of the primitive's surface (its tip)."""
-        if self.kind == "cylinder":
+        if self.kind in ("cylinder", "box"):
             a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
             ring = np.stack([0.5 * self.radius * np.cos(a), 0.5 * self.radius * np.sin(a), np.full(8, self.height)], 1)
             return self.world(np.vstack([[0, 0, self.height], ring]))
@@ -266,6 +274,9 @@ class Primitive:
             r = (self.height + self.sink) / 2
             m = trimesh.creation.icosphere(subdivisions=3, radius=r)
             m.apply_translation([0, 0, self.height - r])
+        elif self.kind == "box":
+            m = trimesh.creation.box(extents=[2 * self.radius, 2 * self.radius, self.height + self.sink])
+            m.apply_translation([0, 0, (self.height - self.sink) / 2])
         else:
             m = trimesh.Trimesh(*_arc_capsule(self.major_radius, self.radius, self.arc, sections), process=False)
             m.apply_translation([0, 0, -self.sink])
@@ -327,7 +338,8 @@ def place_primitive(kind: str, vertices: np.ndarray, faces: np.ndarray, at: Surf
     if kind not in KINDS:
         raise ProceduralError(f"unknown primitive kind {kind!r}; choose one of {KINDS}")
     rot = _frame(at.normal)
-    shape = {"cylinder": (0.3, 0.15), "cone": (0.45, 0.15), "sphere": (0.0, 0.25), "handle": (0.15, 0.0)}
+    shape = {"cylinder": (0.3, 0.15), "cone": (0.45, 0.15), "sphere": (0.0, 0.25), "box": (0.25, 0.15),
+             "handle": (0.15, 0.0)}
     radius_frac, sink_frac = shape[kind]
     radius, sink = radius_frac * height, sink_frac * height
     for step in range(10):
@@ -518,7 +530,7 @@ def insertion(vertices, faces, kind: str = "cylinder", point: SurfacePoint | Non
     """Insert a primitive ``kind`` at a surface point; M_e is the smooth union re-meshed.
 
     ==============  ========================================================================
-    ``kind``        ``'cylinder'``, ``'cone'``, ``'sphere'`` or ``'handle'`` (half torus).
+    ``kind``        ``'cylinder'``, ``'cone'``, ``'sphere'``, ``'box'`` or ``'handle'`` (half torus).
     ``point``       where to insert; ``None``: :func:`surface_point` with ``direction``/``seed``.
     ``size``        tip height above the surface, as a fraction of the bounding diagonal.
     ``blend``       smooth-union radius as a fraction of the diagonal (the fillet M_e has).

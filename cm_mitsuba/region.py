@@ -14,6 +14,8 @@ from typing import Literal, NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .errors import BadInput
+
 __all__ = ["EPS0_FRACTION", "EPS1_FRACTION", "RegionError", "IntersectionRegions", "Submesh",
            "distance_to_seam", "intersection_regions", "submesh"]
 
@@ -22,7 +24,7 @@ EPS0_FRACTION = 0.08
 EPS1_FRACTION = 0.05
 
 
-class RegionError(ValueError):
+class RegionError(BadInput):
     """Bad region parameters: empty seam, non-positive or misordered eps, mismatched masks."""
 
 

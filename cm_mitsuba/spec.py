@@ -11,10 +11,12 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from .errors import BadInput
+
 OPERATIONS = ("insert", "delete", "replace", "drag")
 
 
-class SpecError(ValueError):
+class SpecError(BadInput):
     """An edit spec is malformed; the message names the field and what is allowed."""
 
 

@@ -53,10 +53,11 @@ import mitsuba as mi
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from .errors import BadInput
 from .colorfield import GridField, HashGridField
 
 
-class TextureInputError(ValueError):
+class TextureInputError(BadInput):
     """Inputs to texture harmonisation are malformed (shape, range, emptiness, finiteness)."""
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .export import AtlasTooSmallError, bake_new_region, export_glb, load_glb_back
+from .export import bake_new_region, export_glb, load_glb_back
 from .io import write_image, write_json
 from .objects import TexturedMesh
 from .texture import HarmonizationConfig, harmonize_texture
@@ -95,13 +95,7 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     # Baked per texel from the full-detail initial colours plus the harmonising residual field
     # (the samples alone would blur texture detail finer than their spacing).
     field = lambda p: np.clip(initial(p) + result.residual.eval_numpy(p), 0.0, 1.0)  # noqa: E731
-    for size in (texture_size, 2 * texture_size, 4 * texture_size):
-        try:  # a dense new region can need more texels than asked for; grow the atlas rather than fail
-            atlas = bake_new_region(fused_vertices, new_f, field, texture_size=size)
-            break
-        except AtlasTooSmallError:
-            if size == 4 * texture_size:
-                raise
+    atlas = bake_new_region(fused_vertices, new_f, field, texture_size=texture_size, max_size=4 * texture_size)
     seconds["bake"] = lap()
     export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image)
     seconds["export"] = lap()

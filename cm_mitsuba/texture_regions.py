@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import BadInput
+from .mesh import verbatim_faces
 from .objects import TexturedMesh
 
 __all__ = ["TextureDataError", "TextureRegions", "texture_regions", "corner_uv", "sample_texture",
@@ -27,7 +29,7 @@ __all__ = ["TextureDataError", "TextureRegions", "texture_regions", "corner_uv",
 GREY = 0.6
 
 
-class TextureDataError(ValueError):
+class TextureDataError(BadInput):
     """Texture data cannot be used as given; the message says why and what to pass instead."""
 
 
@@ -100,21 +102,6 @@ class TextureRegions:
                 f"new={len(self.new_faces)})")
 
 
-def _canonical_rotation(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each triplet rotated to its lexicographically smallest rotation, and the shift ``r`` used
-    (``canonical[j] = ids[(j + r) % 3]``). Rotations keep the winding; a flipped face differs."""
-    rots = np.stack([np.roll(ids, -r, axis=1) for r in range(3)], axis=1)   # (F,3 rotations,3)
-    best = np.zeros(len(ids), np.int64)
-    for r in (1, 2):
-        cand, cur = rots[:, r], rots[np.arange(len(ids)), best]
-        diff = cand != cur
-        first = np.argmax(diff, axis=1)
-        rows = np.arange(len(ids))
-        smaller = diff.any(axis=1) & (cand[rows, first] < cur[rows, first])
-        best[smaller] = r
-    return rots[np.arange(len(ids)), best], best
-
-
 def texture_regions(fused_vertices, fused_faces, original: TexturedMesh) -> TextureRegions:
     """Preserved faces of the fused mesh (exact copies of original faces) and the new ones.
 
@@ -125,22 +112,9 @@ def texture_regions(fused_vertices, fused_faces, original: TexturedMesh) -> Text
     """
     v_t, f_t = _mesh_arrays(fused_vertices, fused_faces, "fused mesh")
     v_o, f_o = _mesh_arrays(original.vertices, original.faces, "original")
-    # One integer id per distinct position over both meshes, from the exact float64 bits.
-    bits = np.ascontiguousarray(np.vstack([v_t, v_o]) + 0.0).view(np.uint64)
-    _, pos_id = np.unique(bits, axis=0, return_inverse=True)
-    pos_id = pos_id.reshape(-1)
-    key_t, rot_t = _canonical_rotation(pos_id[:len(v_t)][f_t])
-    key_o, rot_o = _canonical_rotation(pos_id[len(v_t):][f_o])
-    _, key_id = np.unique(np.vstack([key_o, key_t]), axis=0, return_inverse=True)
-    key_id = key_id.reshape(-1)
-    first = np.full(key_id.max() + 1 if len(key_id) else 0, -1, np.int64)
-    first[key_id[:len(f_o)][::-1]] = np.arange(len(f_o))[::-1]      # duplicates: the first M_o face wins
-    match = first[key_id[len(f_o):]]
+    match, corner_map = verbatim_faces(v_t, f_t, v_o, f_o)
     preserved = np.flatnonzero(match >= 0)
-    orig = match[preserved]
-    k = np.arange(3)[None, :]
-    corner_map = ((k - rot_t[preserved, None]) % 3 + rot_o[orig, None]) % 3
-    return TextureRegions(preserved, orig, corner_map, np.flatnonzero(match < 0), len(f_t))
+    return TextureRegions(preserved, match[preserved], corner_map[preserved], np.flatnonzero(match < 0), len(f_t))
 
 
 def corner_uv(mesh: TexturedMesh, faces: np.ndarray | None = None) -> np.ndarray:

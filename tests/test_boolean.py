@@ -137,7 +137,7 @@ def test_clean_mesh_welds_duplicates_and_drops_degenerate_faces(sphere):
 
 
 @pytest.mark.parametrize("mesh, message", [
-    ("open_box", r"open boundary: 3 boundary edges"),
+    ("open_box", r"open boundary: a hole of 3 boundary edges at \(-0.5, .* from the edit"),
     ("nan", r"non-finite coordinates: 1 vertices"),
     ("empty", r"empty mesh"),
     ("inverted", r"negative volume"),

@@ -86,8 +86,10 @@ def test_bake_fills_charts_and_samples_the_field(cube_union):
     uv = (w[..., None] * baked.uv[None]).sum(2).reshape(-1, 2)
     err = np.abs(sample_texture(baked.image, uv) - field(points)).max(1)
     assert np.median(err) < 1e-4 and err.max() < 5e-3
+    # xatlas packs at another scale without padding: compare the fill beyond the charts per chart texel
     no_gutter = bake_new_region(r.vertices, faces, field, texture_size=128, padding=0)
-    assert no_gutter.filled.sum() < baked.filled.sum()
+    beyond = lambda b: (b.filled.sum() - b.chart_mask.sum()) / b.chart_mask.sum()  # noqa: E731
+    assert beyond(no_gutter) < 0.5 * beyond(baked)
 
 
 def test_bake_pbr_field_and_bad_inputs(cube_union):

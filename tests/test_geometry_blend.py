@@ -19,7 +19,7 @@ def _run(case: str, iterations: int = ITERATIONS):
     edit = procedural.builtin_case(case)
     boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, edit.operation,
                                    BlendConfig(iterations=iterations, progress=False))
-    return edit, boolean, blend, geometry_report(boolean, blend, edit.reference, edit.original[0])
+    return edit, boolean, blend, geometry_report(boolean, blend, edit.reference, edit.original)
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_mismatched_reference_leaves_no_step(mismatched):
 
 def test_outputs_are_written(insertion, tmp_path):
     edit, boolean, blend, _ = insertion
-    report = save_geometry_outputs(tmp_path, boolean, blend, edit.reference, edit.original[0], views=2)
+    report = save_geometry_outputs(tmp_path, boolean, blend, edit.reference, edit.original, views=2)
     for name in ("fused.ply", "fused.obj", "fused.glb", "boolean.ply", "loss_curve.png", "geometry.json",
                  "views/view0_n_p.png", "views/view1_n_hat.png", "views/view0_mask.png"):
         assert (tmp_path / name).is_file(), name
@@ -172,7 +172,7 @@ def test_real_meshes(shared_meshes, folder, name, direction):
     boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, "union",
                                    BlendConfig(iterations=120, image_size=64, progress=False))
     _frozen_checks(edit, boolean, blend)
-    report = geometry_report(boolean, blend, edit.reference, edit.original[0])["fused"]
+    report = geometry_report(boolean, blend, edit.reference, edit.original)["fused"]
     assert report["watertight"] and report["edge_manifold"] and report["self_intersecting_pairs"] == 0
     assert report["dihedral_seam_max"] < geometry_report(boolean, blend, edit.reference)["boolean"]["dihedral_seam_max"]
 

@@ -11,12 +11,13 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import Failure
 from ..cameras import View
 from ..objects import TexturedMesh
 from ..spec import Camera, EditSpec, SpecError
 
 
-class BackendError(RuntimeError):
+class BackendError(Failure):
     """A backend failed while running: a command failed or timed out, a service was
     unreachable or reported a failure, or an optional package is not installed."""
 

@@ -54,7 +54,7 @@ from ..spec import EditSpec, SpecError
 from .base import check_options, check_reference_image, reference_view
 
 PARAMETERS = {
-    "kind": "primitive to insert: cylinder, cone, sphere or handle (insert: cylinder, replace: cone)",
+    "kind": "primitive to insert: cylinder, cone, sphere, box or handle (insert: cylinder, replace: cone)",
     "direction": "3-vector from the centroid towards the edit spot (default: towards the camera)",
     "point": "3D point, snapped to the surface, where the edit sits (overrides direction)",
     "size": "inserted part's height over the bounding diagonal (default 0.2)",
