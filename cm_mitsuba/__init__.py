@@ -13,5 +13,19 @@ from .variant import VariantError, set_variant  # noqa: E402
 
 set_variant()
 
+
+def _thread_count() -> None:
+    """``CM_MITSUBA_THREADS=N`` limits Dr.Jit's worker threads (set by the batch runner per case)."""
+    import os
+
+    value = os.environ.get("CM_MITSUBA_THREADS")
+    if value:
+        import drjit
+
+        drjit.set_thread_count(max(1, int(value)))
+
+
+_thread_count()
+
 __version__ = "0.1.0"
 __all__ = ["LLVMNotFoundError", "VariantError", "set_variant", "__version__"]

@@ -130,6 +130,22 @@ def rig(points: np.ndarray, n_views: int = 8, elevations: tuple[float, ...] = (1
     return views
 
 
+def look_from(points: np.ndarray, direction, fov: float = 40.0, fill: float = 0.9,
+              resolution: int | tuple[int, int] = 512, up=(0.0, 1.0, 0.0)) -> View:
+    """One camera on the side ``direction`` of ``points`` (from their centre) that frames them all:
+    their bounding sphere fills ``fill`` of the smaller film side. ``up`` is kept unless it is
+    nearly parallel to the view, then the nearest axis that is not."""
+    d = np.asarray(direction, np.float64)
+    d = d / np.linalg.norm(d)
+    up = np.asarray(up, np.float64)
+    if abs(up @ d) > 0.95 * np.linalg.norm(up):
+        up = np.eye(3)[int(np.argmin(np.abs(d)))]
+    # rig() measures elevation from the plane normal to its axis: 90 degrees looks down -axis
+    view = rig(points, n_views=1, elevations=(90.0,), axis=tuple(d), fov=fov, fill=fill, resolution=resolution)[0]
+    return View(view.origin, view.target, tuple(up / np.linalg.norm(up)), view.fov, view.width, view.height,
+                view.crop, view.near_clip, view.far_clip)
+
+
 def sensors(views: list[View], spp: int = 1) -> list[mi.Sensor]:
     """Mitsuba sensors for a list of views."""
     return [v.sensor(spp) for v in views]

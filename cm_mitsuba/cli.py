@@ -63,6 +63,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", type=int, default=1, help="number of views (default 1)")
     _common(p)
 
+    p = sub.add_parser("batch", help="run many edit specs (on Ray when installed), measure them, write a summary",
+                       description="Run every edit spec into OUT/<spec name>/, each in a process of its own (a "
+                                   "Ray task when Ray is installed): a case that fails, crashes or times out is "
+                                   "recorded and the batch goes on; finished cases are skipped when re-run. "
+                                   "Each finished case is measured from its files (fidelity metrics); the batch "
+                                   "ends with OUT/summary.json and OUT/index.html.")
+    p.add_argument("specs", nargs="+", type=Path, help="edit spec JSON files (or folders of them)")
+    p.add_argument("--out", type=Path, default=Path("out/batch"), help="output folder (default: out/batch)")
+    p.add_argument("--address", default=None, help="Ray cluster to join (default: start a local instance)")
+    ray = p.add_mutually_exclusive_group()
+    ray.add_argument("--ray", dest="ray", action="store_true", default=None, help="require Ray")
+    ray.add_argument("--no-ray", dest="ray", action="store_false", help="worker subprocesses, one after another")
+    p.add_argument("--timeout", type=float, default=3600.0, help="seconds per case (default 3600)")
+    p.add_argument("--cpus-per-task", type=int, default=None, help="cores per case (default: up to 4)")
+    p.add_argument("--fast", action="store_true", help="reduced iterations and resolution")
+    p.add_argument("--no-metrics", action="store_true", help="do not measure the cases")
+    p.add_argument("--scorer", action="append", default=[], metavar="NAME=WEIGHTS",
+                   help="optional image-quality scorer: clip=WEIGHTS, nima=WEIGHTS or NAME=module:function")
+    _common(p)
+
     p = sub.add_parser("metrics", help="seam metrics of a fused mesh against a reference",
                        description="Geometry seam metrics (dihedral angles in and outside the band, "
                                    "Chamfer to the reference, boundary step, bit-identity, validity).")

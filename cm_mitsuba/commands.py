@@ -131,6 +131,26 @@ def fuse(args: argparse.Namespace) -> dict:
     return report
 
 
+def batch(args: argparse.Namespace) -> dict:
+    """Run many edit specs (``cm-mitsuba batch``); see :mod:`cm_mitsuba.batch`."""
+    from .batch import BatchConfig, run_batch
+
+    specs = []
+    for p in args.specs:
+        specs += sorted(q for q in p.glob("*.json") if q.name != "cases.json") if p.is_dir() else [p]
+    if not specs:
+        raise InputError(f"no edit specs found in {', '.join(map(str, args.specs))}")
+    kwargs = {} if args.cpus_per_task is None else {"cpus_per_task": args.cpus_per_task}
+    cfg = BatchConfig(fast=args.fast, metrics=not args.no_metrics, timeout=args.timeout, ray=args.ray,
+                      address=args.address, scorers=tuple(args.scorer), progress=not args.quiet, **kwargs)
+    summary = run_batch(specs, args.out, cfg)
+    if not args.json:
+        print(f"batch: {summary['cases']} cases, {summary['failures']} not ok ({summary['runner']}); "
+              f"summary in {args.out / 'summary.json'}, pictures in {args.out / 'index.html'}")
+    summary.pop("records")
+    return summary
+
+
 def demo(args: argparse.Namespace) -> dict:
     """The default edit on the built-in textured cube: insert a part with the procedural backends."""
     from .pipeline import run_edit

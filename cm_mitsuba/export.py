@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_path, write_image
+from .io import InputError, atomic_path, load_glb_parts, write_image
 from .mesh import vertex_normals
 from .objects import TexturedMesh
 from .texture_regions import (GREY, TextureDataError, TextureRegions, _checked_mesh, _mesh_arrays, corner_uv,
@@ -437,47 +437,25 @@ def export_glb(path, fused_vertices, fused_faces, regions: TextureRegions, origi
 #  Reading back (checks)
 # ----------------------------------------------------------------------------
 
-def _float_rgb(image) -> np.ndarray | None:
-    return None if image is None else np.asarray(image.convert("RGB"), np.float32) / 255.0
-
-
 def load_glb_back(path) -> dict[str, TexturedMesh]:
-    """The GLB's meshes by name as TexturedMeshes (per-vertex UV, base colour and MR textures,
-    factors; glTF's default 1.0 for absent factors), read with trimesh."""
-    import trimesh
-
-    path = Path(path)
-    if not path.is_file():
-        raise TextureDataError(f"GLB not found: {path}")
-    scene = trimesh.load(str(path), process=False, force="scene")
-    out = {}
-    for name, g in scene.geometry.items():
-        mat = getattr(g.visual, "material", None)
-        uv = getattr(g.visual, "uv", None)
-        rough = getattr(mat, "roughnessFactor", None)
-        metal = getattr(mat, "metallicFactor", None)
-        out[name] = TexturedMesh(np.asarray(g.vertices), np.asarray(g.faces), uv=uv,
-                                 texture=_float_rgb(getattr(mat, "baseColorTexture", None)),
-                                 metallic_roughness=_float_rgb(getattr(mat, "metallicRoughnessTexture", None)),
-                                 roughness=1.0 if rough is None else rough, metallic=1.0 if metal is None else metal)
-    return out
+    """The GLB's meshes by name as TexturedMeshes, read back by glTF's rules
+    (:func:`cm_mitsuba.io.load_glb_parts`)."""
+    try:
+        return load_glb_parts(path)
+    except InputError as exc:
+        raise TextureDataError(str(exc)) from None
 
 
 def render_glb(path, resolution: int = 32, spp: int = 4) -> np.ndarray:
     """A Mitsuba render (H,W,3 linear RGB) of the GLB read back, framed by one rig view.
 
-    Each part renders with its base colour texture; Mitsuba's principled BSDF gets the
-    part's mean roughness and metallic (texture × factor) as scalars.
+    Each part renders with its own glTF material (base colour texture x factor, roughness
+    and metallic from the metallic-roughness texture's G and B x factors).
     """
     from .cameras import rig
     from .render import mitsuba_mesh, render_pbr
 
     parts = load_glb_back(path)
-    meshes = []
-    for m in parts.values():
-        mr = m.metallic_roughness if m.metallic_roughness is not None else np.ones((1, 1, 3), np.float32)
-        meshes.append(mitsuba_mesh(m, roughness=float(mr[..., 1].mean() * m.roughness),
-                                   metallic=float(mr[..., 2].mean() * m.metallic)))
     points = np.vstack([m.vertices for m in parts.values()])
     view = rig(points, n_views=1, elevations=(30.0,), resolution=int(resolution))[0]
-    return render_pbr(meshes, view, spp=spp)["rgb"]
+    return render_pbr([mitsuba_mesh(m) for m in parts.values()], view, spp=spp)["rgb"]

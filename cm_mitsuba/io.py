@@ -179,6 +179,19 @@ def load_mesh(path: str | os.PathLike):
     return merged
 
 
+def load_glb_parts(path: str | os.PathLike) -> dict:
+    """The meshes of a glTF/GLB file by name, each a TexturedMesh with its own material (glTF
+    rules, see :func:`_textured`): what a glTF viewer would show, part by part."""
+    import trimesh
+
+    path = existing_file(path, "glTF file", "glTF", (".glb", ".gltf"))
+    try:
+        scene = trimesh.load(str(path), process=False, force="scene")
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise InputError(f"cannot read glTF {path}: {exc}") from None
+    return {name: _textured(g) for name, g in scene.geometry.items() if len(getattr(g, "faces", ()))}
+
+
 def _mesh_parts(loaded) -> list:
     import trimesh
 
@@ -198,6 +211,9 @@ def _merge_parts(parts) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _textured(mesh):
+    """A trimesh mesh as a TexturedMesh, its material read by glTF's rules where it has one:
+    base colour = texture (sRGB) x baseColorFactor (linear), factors default to 1.0."""
+    from .color import to_linear, to_srgb
     from .objects import TexturedMesh
 
     v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
@@ -215,11 +231,18 @@ def _textured(mesh):
         colors = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
     else:
         colors = _ply_float_colors(mesh)
+    # glTF's defaults for absent factors are 1.0 (spec 3.9.2); other formats carry no PBR factors.
+    gltf = type(material).__name__ == "PBRMaterial"
+    factor = getattr(material, "baseColorFactor", None) if gltf else None
+    if factor is not None and not np.all(np.asarray(factor)[:3] == 255):
+        rgb = np.asarray(factor, np.float32)[:3] / 255.0   # trimesh keeps the factor as 8-bit RGBA
+        if texture is not None:
+            texture = to_srgb(to_linear(texture) * rgb)
+        elif colors is None:
+            colors = np.tile(to_srgb(rgb), (len(v), 1))
     if uv is not None and len(uv) != len(v):
         uv = None
     keep_uv = texture is not None or metallic_roughness is not None
-    # glTF's defaults for absent factors are 1.0 (spec 3.9.2); other formats carry no PBR factors.
-    gltf = type(material).__name__ == "PBRMaterial"
     return TexturedMesh(v, f, uv=uv if keep_uv else None, texture=texture, vertex_colors=colors,
                         roughness=roughness if roughness is not None else (1.0 if gltf else 0.6),
                         metallic=metallic if metallic is not None else (1.0 if gltf else 0.0),

@@ -5,6 +5,8 @@ the pure-numpy stages too.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 
@@ -129,3 +131,37 @@ def verbatim_faces(vertices: np.ndarray, faces: np.ndarray, original_vertices: n
     corner_map = ((k - rot_t[:, None]) % 3 + rot_o[np.maximum(match, 0), None]) % 3
     corner_map[match < 0] = -1
     return match, corner_map
+
+
+class SurfaceSamples(NamedTuple):
+    """Points drawn on a triangle mesh: ``points`` (N,3), the ``faces`` (N,) they lie on and their
+    ``barycentric`` (N,3) coordinates there."""
+    points: np.ndarray
+    faces: np.ndarray
+    barycentric: np.ndarray
+
+    def interpolate(self, faces: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Per-vertex ``values`` (V,C) of the sampled mesh (faces ``faces``) at the samples."""
+        return np.einsum("nk,nkc->nc", self.barycentric, np.asarray(values)[np.asarray(faces)[self.faces]])
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> SurfaceSamples:
+    """``count`` points uniform by area over the faces (reproducible by ``seed``)."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    p = v[f]
+    area = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    if len(f) == 0 or not area.sum() > 0:
+        raise ValueError("cannot sample a mesh with no faces or zero area")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(f), size=int(count), p=area / area.sum())
+    r1, r2 = rng.random(int(count)), rng.random(int(count))
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return SurfaceSamples(np.einsum("nk,nkd->nd", bary, p[face]), face, bary)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit face normals (F,3); zero-area faces get (0, 0, 0)."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)

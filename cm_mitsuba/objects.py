@@ -67,8 +67,9 @@ class TexturedMesh:
                 raise ValueError(f"metallic_roughness must be (H,W,3), got {self.metallic_roughness.shape}")
         self.roughness, self.metallic = float(self.roughness), float(self.metallic)
 
-    def per_vertex_uv(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(vertices, faces, uv)`` with one UV per vertex, duplicating vertices on UV seams.
+    def per_vertex_uv(self, with_index: bool = False) -> tuple[np.ndarray, ...]:
+        """``(vertices, faces, uv)`` with one UV per vertex, duplicating vertices on UV seams
+        (and, with ``with_index``, the index of the vertex of this mesh each one copies).
 
         This is the layout :func:`cm_mitsuba.mesh.to_mitsuba` expects; the result is no
         longer watertight by index wherever a seam was split.
@@ -76,10 +77,12 @@ class TexturedMesh:
         if self.uv is None:
             raise ValueError("this mesh has no UVs")
         if self.uv_faces is None:
-            return self.vertices.copy(), self.faces.copy(), self.uv.copy()
+            out = (self.vertices.copy(), self.faces.copy(), self.uv.copy())
+            return out + (np.arange(len(self.vertices)),) if with_index else out
         corners = np.stack([self.faces.ravel(), self.uv_faces.ravel()], axis=1)
         pairs, inverse = np.unique(corners, axis=0, return_inverse=True)
-        return self.vertices[pairs[:, 0]], inverse.reshape(-1, 3).astype(np.int64), self.uv[pairs[:, 1]]
+        out = (self.vertices[pairs[:, 0]], inverse.reshape(-1, 3).astype(np.int64), self.uv[pairs[:, 1]])
+        return out + (pairs[:, 0],) if with_index else out
 
     def __repr__(self) -> str:
         tex = "x".join(map(str, self.texture.shape[:2])) if self.texture is not None else "none"

@@ -7,7 +7,7 @@ the report says which stage stopped it.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,7 @@ class EditResult:
     report: dict
     fused: list[objects.TexturedMesh] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
+    spec: EditSpec | None = None   # the spec as run: its camera resolved
 
     def __repr__(self) -> str:
         return f"EditResult(out={str(self.out)!r}, stages={list(self.report.get('stages', {}))})"
@@ -48,6 +49,53 @@ class EditResult:
 def load_original(spec: EditSpec) -> objects.TexturedMesh:
     """M_o from the spec's mesh path or ``builtin:NAME``."""
     return load_object(spec.mesh)
+
+
+#: Where an unframed reference camera looks from, when nothing says where the edit sits.
+DEFAULT_VIEW_DIRECTION = (2.2, 1.6, 2.6)
+
+
+def resolve_camera(spec: EditSpec, original: objects.TexturedMesh, editor=None) -> EditSpec:
+    """A copy of ``spec`` with a concrete reference camera (the spec itself is not changed).
+
+    The scene's first sensor when the spec names a scene; the spec's camera when it has an
+    origin; else one framed here: the whole object, seen from the side where the edit sits
+    (``editor.focus(spec, original)``, e.g. the procedural backend's spot) or from
+    :data:`DEFAULT_VIEW_DIRECTION`; if the object hides that spot from there, the part
+    around the spot, seen along its normal.
+    """
+    if spec.scene:
+        return replace(spec, camera=camera_from_scene(spec.scene))
+    cam = spec.camera
+    if cam.origin is not None:
+        return spec
+    focus = editor.focus(spec, original) if hasattr(editor, "focus") else None
+    v = original.vertices
+    size = (cam.width, cam.height)
+    centre = cameras.bounding_sphere(v).center
+    if focus is None:
+        view = cameras.look_from(v, DEFAULT_VIEW_DIRECTION, cam.fov, 0.85, size, cam.up)
+    else:
+        side = focus.point - centre
+        side = side / max(np.linalg.norm(side), 1e-12)
+        view = cameras.look_from(v, focus.normal + 0.6 * side, cam.fov, 0.85, size, cam.up)
+        if not _sees(view, focus.point, original):
+            diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+            near = v[np.linalg.norm(v - focus.point, axis=1) < 0.3 * diag]
+            view = cameras.look_from(near if len(near) else v, focus.normal, cam.fov, 0.85, size, cam.up)
+    return replace(spec, camera=replace(cam, origin=tuple(map(float, view.origin)),
+                                        target=tuple(map(float, view.target)), up=tuple(map(float, view.up))))
+
+
+def _sees(view: cameras.View, point: np.ndarray, mesh: objects.TexturedMesh) -> bool:
+    """Whether the first surface hit on the ray from the camera through ``point`` is that point."""
+    from .render import ray_cast
+
+    o = np.asarray(view.origin, np.float64)
+    d = (point - o) / np.linalg.norm(point - o)
+    hit, ok = ray_cast(mesh.vertices, mesh.faces, o[None], d[None])
+    diag = float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
+    return bool(ok[0]) and float(np.linalg.norm(hit[0] - point)) < 0.02 * diag
 
 
 def run_edit(spec: EditSpec, out: str | Path, progress: bool = True, fast: bool = False) -> EditResult:
@@ -78,17 +126,18 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     # ------------------------------------------------------------ render
     t0 = time.perf_counter()
     original = load_original(spec)
-    if spec.scene:
-        spec.camera = camera_from_scene(spec.scene)
+    editor = make_editor(spec.editor)
+    spec = resolve_camera(spec, original, editor)
+    result.spec = spec
     view = reference_view(spec.camera)
     spp = 16 if fast else 64
     before = to_srgb(render_pbr(mitsuba_mesh(original), view, spp=spp)["rgb"])
     files.append(str(write_image(out / "reference.png", before)))
-    stage("render", t0, vertices=len(original.vertices), faces=len(original.faces))
+    stage("render", t0, vertices=len(original.vertices), faces=len(original.faces), camera=asdict(spec.camera))
 
     # -------------------------------------------------------------- edit
     t0 = time.perf_counter()
-    edited = make_editor(spec.editor).edit(before, spec, original)
+    edited = editor.edit(before, spec, original)
     files.append(str(write_image(out / "edited.png", edited)))
     stage("edit", t0, backend=spec.editor.name)
 
@@ -110,7 +159,7 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     alignment = align_similarity(v_e, f_e, v_o, f_o, seed=spec.seed, source_colors=colors_e,
                                  target_colors=transfer_colors(v_o, original))
     aligned = alignment.apply(v_e)
-    files.append(str(write_mesh(out / "aligned.ply", aligned, f_e)))
+    files.append(str(write_mesh(out / "aligned.ply", aligned, f_e, vertex_colors=colors_e)))
     stage("align", t0, scale=alignment.scale, rms=alignment.rms, inliers=alignment.inlier_fraction,
           matrix=alignment.matrix.tolist(), notes=notes)
 
@@ -185,7 +234,7 @@ def _pictures(out: Path, original, fused, boolean, blend, spec: EditSpec, spp: i
     seam = boolean.seam_points
     close = cameras.rig(seam, n_views=1, elevations=(40.0,), resolution=min(spec.camera.width, 512),
                         axis=tuple(_seam_axis(blend)), fill=0.5)[0]
-    fused_meshes = [mitsuba_mesh(part, roughness=part.roughness, metallic=part.metallic) for part in fused]
+    fused_meshes = [mitsuba_mesh(part) for part in fused]
     for tag, v in (("reference", view), ("closeup", close)):
         after = to_srgb(render_pbr(fused_meshes, v, spp=spp)["rgb"])
         before = to_srgb(render_pbr(mitsuba_mesh(original), v, spp=spp)["rgb"])

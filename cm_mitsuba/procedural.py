@@ -174,6 +174,51 @@ def surface_point(vertices, faces, direction=None, seed: int = 0) -> SurfacePoin
     raise ProceduralError(f"the ray from the centroid along {direction} misses the mesh; pick another direction")
 
 
+def _exposed(v: np.ndarray, f: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(N,) whether a ray leaving each surface point along its normal escapes the mesh."""
+    out = np.zeros(len(points), bool)
+    eps = 1e-4 * bounding_diagonal(v)
+    for k, (p, n) in enumerate(zip(points, normals)):
+        out[k] = len(_ray_hits(v, f, p + eps * n, n)[0]) == 0
+    return out
+
+
+def protrusion_tips(vertices, faces, count: int = 8, radius_frac: float = 0.12, separation_frac: float = 0.15,
+                    candidates: int = 3000, seed: int = 0) -> list[tuple[SurfacePoint, float]]:
+    """Tips of the parts that stick out of a body (horns, ears, a tail, fins), most prominent first.
+
+    A vertex's prominence is how far it stands out of the centroid of the surface around it
+    (within ``radius_frac`` of the diagonal), along its normal, in units of that radius; tips
+    are local maxima at least ``separation_frac`` apart whose normal ray leaves the body.
+    Returns ``(SurfacePoint, prominence)`` pairs (at most ``count``).
+    """
+    from scipy.spatial import cKDTree
+
+    v, f = check_closed_mesh(vertices, faces)
+    diag = bounding_diagonal(v)
+    normals = vertex_normals(v, f)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(v), size=min(candidates, len(v)), replace=False)
+    tree = cKDTree(v)
+    radius = radius_frac * diag
+    score = np.empty(len(pick))
+    for k, i in enumerate(pick):
+        around = v[tree.query_ball_point(v[i], radius)]
+        score[k] = (v[i] - around.mean(axis=0)) @ normals[i] / radius
+    order = pick[np.argsort(-score)]
+    prominence = dict(zip(pick, score))
+    tips: list[tuple[SurfacePoint, float]] = []
+    for i in order:
+        if prominence[i] <= 0 or len(tips) >= count:
+            break
+        if any(np.linalg.norm(v[i] - t.point) < separation_frac * diag for t, _ in tips):
+            continue
+        n = normals[i] / np.linalg.norm(normals[i])
+        if _exposed(v, f, v[i][None], n[None])[0]:
+            tips.append((SurfacePoint(v[i].copy(), n), float(prominence[i])))
+    return tips
+
+
 # ----------------------------------------------------------------------------------------
 # Primitives: analytic signed distances and closed meshes in a local frame (z = normal)
 # ----------------------------------------------------------------------------------------

@@ -11,51 +11,63 @@ import drjit as dr
 import mitsuba as mi
 
 from .cameras import View
+from .color import to_linear, to_srgb  # noqa: F401  (re-exported: render.to_srgb is the usual spelling)
 from .mesh import to_mitsuba, vertex_normals
 from .objects import TexturedMesh
+from .texture_regions import GREY
 from .plugins.mesh_aov import MeshAOVIntegrator, split_aovs
 from .plugins.pbr_aov import PBRAOVIntegrator
 
 
-def to_linear(srgb: np.ndarray) -> np.ndarray:
-    """sRGB display values to linear (IEC 61966-2-1)."""
-    c = np.clip(np.asarray(srgb, np.float32), 0, None)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def to_srgb(linear: np.ndarray) -> np.ndarray:
-    """Linear values to sRGB display values, clipped to [0, 1]."""
-    c = np.clip(np.asarray(linear, np.float32), 0, 1)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055).astype(np.float32)
+def _bitmap(image: np.ndarray) -> dict:
+    """A Mitsuba bitmap texture of linear data; glTF's default sampler wraps (REPEAT)."""
+    return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(image, np.float32)), "raw": True,
+            "filter_type": "bilinear", "wrap_mode": "repeat"}
 
 
 def base_color_texture(mesh: TexturedMesh) -> dict | float:
     """The ``base_color`` input of a principled BSDF for this mesh: bitmap, vertex colours or grey."""
     if mesh.texture is not None and mesh.uv is not None:
-        bitmap = mi.Bitmap(np.ascontiguousarray(to_linear(mesh.texture)))
-        return {"type": "bitmap", "bitmap": bitmap, "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"}
+        return _bitmap(to_linear(mesh.texture))
     if mesh.vertex_colors is not None:
         return {"type": "mesh_attribute", "name": "vertex_color"}
-    return {"type": "rgb", "value": [0.6, 0.6, 0.6]}
+    # the package's grey for uncoloured meshes is a display value, as on export (texture_regions.GREY)
+    return {"type": "rgb", "value": [float(to_linear(np.float32(GREY)))] * 3}
 
 
-def mitsuba_mesh(mesh: TexturedMesh, roughness: float = 0.6, metallic: float = 0.0,
-                 face_attributes: dict[str, np.ndarray] | None = None) -> mi.Mesh:
-    """A Mitsuba mesh with smooth normals and a principled BSDF fed by the mesh's colours.
+def metallic_roughness_inputs(mesh: TexturedMesh) -> dict:
+    """``roughness`` and ``metallic`` of a principled BSDF as glTF defines them: the
+    metallic-roughness texture's G and B channels times the factors (a scalar where a channel
+    is constant or there is no texture)."""
+    out = {}
+    for name, channel, factor in (("roughness", 1, mesh.roughness), ("metallic", 2, mesh.metallic)):
+        if mesh.metallic_roughness is None or mesh.uv is None:
+            out[name] = float(factor)
+            continue
+        data = mesh.metallic_roughness[..., channel] * factor
+        out[name] = float(data.flat[0]) if np.ptp(data) == 0 else _bitmap(data[..., None])
+    return out
 
-    UVs follow the OBJ/glTF-in-trimesh convention (v up) and are flipped for
-    Mitsuba, whose bitmaps put v = 0 on the first (top) row.
+
+def mitsuba_mesh(mesh: TexturedMesh, face_attributes: dict[str, np.ndarray] | None = None) -> mi.Mesh:
+    """A Mitsuba mesh with smooth normals and a principled BSDF made from the mesh's material.
+
+    The material follows glTF's rules, so a render shows what a glTF viewer shows: base
+    colour from the (sRGB) texture, else the vertex colours, else grey; roughness and
+    metallic from :func:`metallic_roughness_inputs`. UVs follow the OBJ/glTF-in-trimesh
+    convention (v up) and are flipped for Mitsuba, whose bitmaps put v = 0 on the first
+    (top) row.
     """
     colors = None
-    if mesh.uv is not None and mesh.texture is not None:
-        v, f, uv = mesh.per_vertex_uv()
+    if mesh.uv is not None and (mesh.texture is not None or mesh.metallic_roughness is not None):
+        v, f, uv, copied = mesh.per_vertex_uv(with_index=True)
         uv = np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1)  # faces keep their order: face attributes stay valid
     else:
-        v, f, uv = mesh.vertices, mesh.faces, None
-        if mesh.vertex_colors is not None:
-            colors = {"color": to_linear(mesh.vertex_colors)}
+        (v, f, uv), copied = (mesh.vertices, mesh.faces, None), np.arange(len(mesh.vertices))
+    if mesh.vertex_colors is not None and mesh.texture is None:
+        colors = {"color": to_linear(mesh.vertex_colors[copied])}
     bsdf = mi.load_dict({"type": "principled", "base_color": base_color_texture(mesh),
-                         "roughness": float(roughness), "metallic": float(metallic)})
+                         **metallic_roughness_inputs(mesh)})
     # Normals from the welded geometry so UV seams do not show as shading creases.
     n = vertex_normals(mesh.vertices, mesh.faces)
     if len(v) != len(mesh.vertices):
@@ -109,6 +121,15 @@ def render_mesh_pass(vertices: np.ndarray, faces: np.ndarray, view: View, face_m
     with dr.suspend_grad():
         image = mi.render(scene, integrator=integrator, spp=spp)
     return {k: np.array(v) for k, v in split_aovs(image, integrator.aov_names()).items()}
+
+
+def ray_cast(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray):
+    """First hits (N,3) of rays on a mesh and a (N,) bool of which rays hit."""
+    scene = mi.load_dict({"type": "scene", "mesh": to_mitsuba(vertices, faces)})
+    o, d = origins.astype(np.float32), directions.astype(np.float32)
+    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(o[:, 0], o[:, 1], o[:, 2]), mi.Vector3f(d[:, 0], d[:, 1], d[:, 2])))
+    hit = np.array(si.is_valid(), bool).reshape(-1)
+    return np.array(si.p, np.float64).reshape(3, -1).T, hit
 
 
 def normal_to_rgb(normal: np.ndarray, coverage: np.ndarray | None = None) -> np.ndarray:

@@ -22,9 +22,13 @@ class SpecError(BadInput):
 
 @dataclass
 class Camera:
-    """The reference camera: a pinhole looking from ``origin`` at ``target``."""
+    """The reference camera: a pinhole looking from ``origin`` at ``target``.
 
-    origin: tuple[float, float, float] = (2.2, 1.6, 2.6)
+    With no ``origin`` the pipeline frames one (:func:`cm_mitsuba.pipeline.resolve_camera`):
+    the whole object, seen from the side where the edit sits.
+    """
+
+    origin: tuple[float, float, float] | None = None
     target: tuple[float, float, float] = (0.0, 0.0, 0.0)
     up: tuple[float, float, float] = (0.0, 1.0, 0.0)
     fov: float = 40.0

@@ -15,15 +15,10 @@ Colours are (n, C) arrays in [0, 1] with sRGB in the first three channels.
 """
 from __future__ import annotations
 
-import colour
 import numpy as np
 from scipy.spatial import cKDTree
 
-
-def lab_from_srgb(colors: np.ndarray) -> np.ndarray:
-    """CIELAB (D65) of the sRGB part of ``colors`` (n, >=3) via colour-science."""
-    rgb = np.clip(np.asarray(colors, np.float64)[:, :3], 0.0, 1.0)
-    return colour.XYZ_to_Lab(colour.sRGB_to_XYZ(rgb))
+from .color import delta_e2000, lab_from_srgb  # noqa: F401  (lab_from_srgb: re-exported for notebooks)
 
 
 def default_seam_width(pr_points: np.ndarray) -> float:
@@ -45,8 +40,7 @@ def seam_delta_e(new_points, new_colors, pr_points, pr_colors, seam_width: float
     i, j = seam_pairs(new_points, pr_points, seam_width)
     if len(i) == 0:
         raise ValueError("no new sample lies within seam_width of the preserved region; widen seam_width")
-    de = colour.delta_E(lab_from_srgb(np.asarray(new_colors)[i]), lab_from_srgb(np.asarray(pr_colors)[j]),
-                        method="CIE 2000")
+    de = delta_e2000(lab_from_srgb(np.asarray(new_colors)[i]), lab_from_srgb(np.asarray(pr_colors)[j]))
     return {"median": float(np.median(de)), "p95": float(np.percentile(de, 95)), "pairs": int(len(i))}
 
 

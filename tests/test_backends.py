@@ -27,7 +27,7 @@ from cm_mitsuba.backends import procedural as BP
 from cm_mitsuba.io import InputError, write_image
 from cm_mitsuba.spec import Arrow, Backend, Camera, EditSpec, SpecError
 
-CAMERA = Camera(width=48, height=48)
+CAMERA = Camera(origin=(2.2, 1.6, 2.6), width=48, height=48)
 FAST = {"resolution": 64, "spp": 8}
 
 

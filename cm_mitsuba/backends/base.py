@@ -40,6 +40,9 @@ class ImageToMesh(Protocol):
 
 def reference_view(camera: Camera) -> View:
     """The spec's reference camera as a :class:`~cm_mitsuba.cameras.View`."""
+    if camera.origin is None:
+        raise SpecError("the reference camera has no origin yet: frame it with "
+                        "cm_mitsuba.pipeline.resolve_camera(spec, mesh) (run_edit does)")
     return View(tuple(float(x) for x in camera.origin), tuple(float(x) for x in camera.target),
                 tuple(float(x) for x in camera.up), float(camera.fov), int(camera.width), int(camera.height))
 

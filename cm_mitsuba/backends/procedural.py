@@ -16,14 +16,18 @@ similarity, the :class:`~cm_mitsuba.procedural.ProceduralEdit` steps) is exposed
 :attr:`ProceduralBackend.ground_truth`.  The image passed to the lifter is not looked at.
 
 Operations (``direction`` / ``point`` pick the spot; by default the surface point facing
-the camera, so the edit shows in the reference view):
+the camera, so the edit shows in the reference view; ``mismatch`` offsets the generated
+surface as an imperfect generator would):
 
 ==========  ================================================================================
 insert      :func:`cm_mitsuba.procedural.insertion` of a primitive ``kind`` of tip ``size``.
 delete      the *part* at the spot is cut away: everything above the plane through the lowest
             surface point of the rim (``radius`` around the local mean normal), and at least
             ``depth`` deep, is removed with a rounded (smooth-maximum) edge.  On a protrusion
-            this removes it; on a smooth body it leaves a shallow flat facet or pocket.
+            this removes it; on a smooth body it leaves a shallow flat facet or pocket.  With no
+            spot given, the spot is the most prominent protrusion tip facing the camera
+            (:func:`~cm_mitsuba.procedural.protrusion_tips`); with no ``radius``, the largest
+            radius that removes one part (:func:`part_radius`).
 replace     delete as above, then insert a primitive ``kind`` (default cone) on the cut facet.
 drag        per arrow, as in the paper a deletion followed by an insertion: the part under the
             arrow's start is cut away as for delete and re-attached, rigidly carried, where the
@@ -51,6 +55,7 @@ from scipy import ndimage
 from .. import procedural as P
 from ..objects import TexturedMesh
 from ..spec import EditSpec, SpecError
+from ..render import ray_cast
 from .base import check_options, check_reference_image, reference_view
 
 PARAMETERS = {
@@ -58,11 +63,14 @@ PARAMETERS = {
     "direction": "3-vector from the centroid towards the edit spot (default: towards the camera)",
     "point": "3D point, snapped to the surface, where the edit sits (overrides direction)",
     "size": "inserted part's height over the bounding diagonal (default 0.2)",
-    "radius": "radius of the removed part (delete/replace/drag) over the diagonal (default 0.15)",
+    "radius": "radius of the removed part (delete/replace/drag) over the diagonal (default: the largest that "
+              "removes one protrusion, see part_radius)",
     "depth": "least cut depth below the spot (delete/replace/drag) over the diagonal (default 0.03)",
     "blend": "fillet radius over the diagonal (default 0.03)",
     "resolution": "marching-cubes cells along the longest axis (default 96)",
     "spp": "samples per pixel of the edited image (default 16)",
+    "mismatch": "offset of the generated surface from the exact edit, over the diagonal (default 0; "
+                "|mismatch| <= 0.02): a generator that does not reproduce the kept surface exactly",
 }
 NEW_SURFACE_FRAC = 0.01   # M_e vertices farther than this (x diagonal) from M_o are new surface
 STRIPE_FRAC = 0.025       # stripe period on the new surface (x diagonal)
@@ -126,6 +134,17 @@ def _fraction(params: dict, name: str, default: float, hi: float, zero: bool = F
     return value
 
 
+def _mismatch(value) -> float:
+    try:
+        m = float(value)
+    except (TypeError, ValueError):
+        raise SpecError(f"mismatch must be a number, got {value!r}") from None
+    if not abs(m) <= P.MAX_OFFSET_FRAC:
+        raise SpecError(f"mismatch must lie in [-{P.MAX_OFFSET_FRAC}, {P.MAX_OFFSET_FRAC}] (a fraction of the "
+                        f"bounding diagonal), got {m}")
+    return m
+
+
 def edit_parameters(spec: EditSpec, own: dict | None = None) -> dict:
     """The procedural edit's parameters: ``spec.fusion`` keys of :data:`PARAMETERS`, then the
     options of ``spec.editor`` / ``spec.lifter`` where they name ``'procedural'``, then ``own``;
@@ -140,7 +159,9 @@ def edit_parameters(spec: EditSpec, own: dict | None = None) -> dict:
             merged[key] = value
     kind_default = "cone" if spec.operation == "replace" else "cylinder"
     out = {"kind": str(merged.get("kind", kind_default)),
-           "size": _fraction(merged, "size", 0.2, 1.0), "radius": _fraction(merged, "radius", 0.15, 0.5),
+           "size": _fraction(merged, "size", 0.2, 1.0),
+           "radius": _fraction(merged, "radius", 0.15, 0.5) if "radius" in merged else None,
+           "mismatch": _mismatch(merged.get("mismatch", 0.0)),
            "depth": _fraction(merged, "depth", 0.03, 0.5, zero=True), "blend": _fraction(merged, "blend", 0.03, 0.2),
            "resolution": int(merged.get("resolution", 96)), "spp": int(merged.get("spp", 16)),
            "direction": None if merged.get("direction") is None else _vector("direction", merged["direction"]),
@@ -221,19 +242,6 @@ def camera_rays(view, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array(ray.o, np.float64).reshape(3, -1).T, np.array(ray.d, np.float64).reshape(3, -1).T
 
 
-def ray_cast(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray):
-    """First hits (N,3) of rays on a mesh and a (N,) bool of which rays hit."""
-    import mitsuba as mi
-
-    from ..mesh import to_mitsuba
-
-    scene = mi.load_dict({"type": "scene", "mesh": to_mitsuba(vertices, faces)})
-    o, d = origins.astype(np.float32), directions.astype(np.float32)
-    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(o[:, 0], o[:, 1], o[:, 2]), mi.Vector3f(d[:, 0], d[:, 1], d[:, 2])))
-    hit = np.array(si.is_valid(), bool).reshape(-1)
-    return np.array(si.p, np.float64).reshape(3, -1).T, hit
-
-
 # ----------------------------------------------------------------------------------------
 # Parts: what delete / replace / drag remove
 # ----------------------------------------------------------------------------------------
@@ -259,10 +267,10 @@ def minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * kx + (1 - c) * kx @ kx
 
 
-def part_cutter(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray, radius: float,
-                depth: float) -> P.Primitive:
-    """The cylinder that bounds the part at ``point``: axis along the mean face normal within
-    ``radius``, radius ``radius``, flat base at the lowest rim point (and >= ``depth`` deep)."""
+def _part_extent(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray, radius: float
+                 ) -> tuple[np.ndarray, float, float]:
+    """Around ``point``: the mean face normal within ``radius``, and the heights (along it) of
+    the rim's lowest point and of the highest point within the radius."""
     a, b, c = (vertices[faces[:, k]] for k in range(3))
     fn = np.cross(b - a, c - a)
     near = np.linalg.norm((a + b + c) / 3 - point, axis=1) < radius
@@ -273,9 +281,56 @@ def part_cutter(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray, radi
     rho = np.linalg.norm(q - h[:, None] * n, axis=1)
     inside = (rho <= radius) & (h > -radius)  # this sheet only, not the far side of the body
     rim = inside & (rho >= 0.75 * radius)
-    base = min(float(h[rim if rim.any() else inside].min()) if inside.any() else 0.0, -depth)
+    low = float(h[rim if rim.any() else inside].min()) if inside.any() else 0.0
     top = float(h[inside].max()) if inside.any() else 0.0
+    return n, low, top
+
+
+def part_cutter(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray, radius: float,
+                depth: float) -> P.Primitive:
+    """The cylinder that bounds the part at ``point``: axis along the mean face normal within
+    ``radius``, radius ``radius``, flat base at the lowest rim point (and >= ``depth`` deep)."""
+    n, low, top = _part_extent(vertices, faces, point, radius)
+    base = min(low, -depth)
     return P.Primitive("cylinder", point + base * n, _frame(n), top - base + 0.5 * radius, radius, 0.0)
+
+
+#: A part that delete may remove: at most this share of the body's volume, standing at least
+#: this many radii above its base (a slab of a smooth body stands far less).
+PART_MAX_VOLUME = 0.04
+PART_MIN_HEIGHT = 0.6
+#: Prominence (procedural.protrusion_tips) from which a spot counts as a protrusion's tip.
+TIP_PROMINENCE = 0.35
+
+
+def part_radius(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray, depth: float) -> float:
+    """The radius of the part to delete at ``point``: the largest that removes one protrusion.
+
+    Radii from 3% to 20% of the diagonal are tried; a radius qualifies when the cut
+    (:func:`part_cutter`) removes at most ``PART_MAX_VOLUME`` of the body and what it removes
+    stands at least ``PART_MIN_HEIGHT`` radii above its base. Where nothing sticks out (a
+    smooth body), the cut is a facet: the largest radius up to 15% within the volume bound.
+    """
+    import manifold3d
+
+    def solid(v, f):
+        return manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.ascontiguousarray(v, np.float64),
+                                                     tri_verts=np.ascontiguousarray(f, np.uint64)))
+
+    diag = P.bounding_diagonal(vertices)
+    body = solid(vertices, faces)
+    volume = body.volume()
+    part, facet = None, 0.03 * diag
+    for frac in (0.03, 0.04, 0.055, 0.075, 0.1, 0.13, 0.15, 0.2):
+        cutter = part_cutter(vertices, faces, point, frac * diag, depth)
+        if (body ^ solid(*cutter.mesh(48))).volume() > PART_MAX_VOLUME * volume:
+            break
+        _, low, top = _part_extent(vertices, faces, point, frac * diag)
+        if top - low >= PART_MIN_HEIGHT * frac * diag:      # it stands out of the rim: a part
+            part = frac * diag
+        if frac <= 0.15:
+            facet = frac * diag
+    return part if part is not None else facet
 
 
 def _smooth_cut(values: np.ndarray, cutter: np.ndarray, k: float) -> np.ndarray:
@@ -288,15 +343,34 @@ def _grid(v, f, pad: float, resolution: int, blend: float) -> P.GridSDF:
 
 
 def _spot(v: np.ndarray, f: np.ndarray, params: dict, spec: EditSpec) -> P.SurfacePoint:
-    """Where the edit sits: ``point`` snapped, the ray along ``direction``, or the camera's side."""
+    """Where the edit sits: ``point`` snapped, the ray along ``direction``; else, for a deletion,
+    the most prominent protrusion tip facing the camera, and the camera's side otherwise."""
     if params["point"] is not None:
         closest, face, bary, _ = closest_points(v, f, params["point"][None])
         n = (P.vertex_normals(v, f)[f[face[0]]] * bary[0][:, None]).sum(0)
         return P.SurfacePoint(closest[0], n / np.linalg.norm(n))
     direction = params["direction"]
     if direction is None:
-        direction = np.asarray(spec.camera.origin, np.float64) - v.mean(0)
+        camera = np.asarray(spec.camera.origin, np.float64)
+        if spec.operation in ("delete", "replace"):
+            facing = [t for t, prominence in P.protrusion_tips(v, f) if prominence >= TIP_PROMINENCE
+                      and (camera - t.point) @ t.normal > 0]
+            if facing:
+                return facing[0]
+        direction = camera - v.mean(0)
     return P.surface_point(v, f, direction=direction)
+
+
+def edit_focus(original: TexturedMesh, spec: EditSpec, params: dict) -> P.SurfacePoint | None:
+    """Where an edit of ``spec`` will sit before any camera is known (for framing one): the
+    ``point`` or ``direction`` given, or a deletion's most prominent protrusion; else None."""
+    v, f = welded(original)
+    if params["point"] is not None or params["direction"] is not None:
+        return _spot(v, f, params, spec)
+    if spec.operation in ("delete", "replace"):
+        tips = [t for t, prominence in P.protrusion_tips(v, f) if prominence >= TIP_PROMINENCE]
+        return tips[0] if tips else None
+    return None
 
 
 def _edit(original, region, reference_sdf: P.GridSDF, operation: str, at: P.SurfacePoint, part: P.Primitive,
@@ -326,7 +400,9 @@ def _cut_step(v, f, body: P.GridSDF, cutter: P.Primitive, at, k: float) -> P.Pro
 
 def _delete(v, f, params, spec, diag, then_insert: bool = False):
     at = _spot(v, f, params, spec)
-    cutter = part_cutter(v, f, at.point, params["radius"] * diag, params["depth"] * diag)
+    radius = params["radius"] * diag if params["radius"] is not None else \
+        part_radius(v, f, at.point, params["depth"] * diag)
+    cutter = part_cutter(v, f, at.point, radius, params["depth"] * diag)
     k = params["blend"] * diag
     extra = params["size"] * diag if then_insert else 0.0
     body = _grid(v, f, 0.06 * diag + k + extra, params["resolution"], k)
@@ -349,7 +425,8 @@ def _drag(v, f, params, spec, diag):
     pixels = np.array([[a.start, a.end] for a in spec.arrows], np.float64).reshape(-1, 2)
     origins, directions = camera_rays(view, pixels)
     hits, valid = ray_cast(v, f, origins, directions)
-    r, depth, k = params["radius"] * diag, params["depth"] * diag, params["blend"] * diag
+    r = (params["radius"] if params["radius"] is not None else 0.15) * diag
+    depth, k = params["depth"] * diag, params["blend"] * diag
     moves = []
     for i, arrow in enumerate(spec.arrows):
         if not valid[2 * i]:
@@ -424,6 +501,8 @@ def build(original: TexturedMesh, spec: EditSpec, params: dict) -> ProceduralRes
     v, f = welded(original)
     diag = P.bounding_diagonal(v)
     steps, colour_points = OPERATIONS[spec.operation](v, f, params, spec, diag)
+    if params["mismatch"]:
+        steps[-1] = P.mismatched(steps[-1], params["mismatch"], "offset")
     ev, ef = steps[-1].reference
     # ---- colours: M_o's on kept surface, shifted and striped on new surface ------------
     _, _, _, distance = closest_points(v, f, ev)
@@ -459,6 +538,10 @@ class ProceduralBackend:
         """The (cached) build for this mesh and spec; also stored as :attr:`ground_truth`."""
         self.ground_truth = build(original, spec, edit_parameters(spec, self.options))
         return self.ground_truth
+
+    def focus(self, spec: EditSpec, original: TexturedMesh) -> P.SurfacePoint | None:
+        """Where the edit will sit, for framing a reference camera the spec leaves open."""
+        return edit_focus(original, spec, edit_parameters(spec, self.options))
 
     def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh) -> np.ndarray:
         check_reference_image(image, spec)

@@ -1,0 +1,214 @@
+"""What people look at: a contact-sheet row per case, and the suite's summary and HTML page.
+
+A row is five panels of one height: before and after (the pipeline's reference-view
+renders), the close-up of the result made for the metrics, the pipeline's seam heat map and
+a texture map of CIEDE2000 between the result and the original in that close-up (blue 0 ->
+red 10+, white where either is missing), each captioned. ``summary.json`` holds every case's
+record and, per metric, the median and the worst case; ``index.html`` is a table of all cases
+with their rows, sortable by any column by clicking its header, worst cases first.
+"""
+from __future__ import annotations
+
+import html
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..color import delta_e2000, lab_from_srgb
+from ..io import atomic_path, read_image, write_image, write_json
+
+ROW_HEIGHT = 160
+#: The headline metrics: (record key path, label, which direction is worse)
+HEADLINE = (
+    ("geometry.valid", "valid", "low"),
+    ("geometry.verbatim_far", "verbatim far faces", "low"),
+    ("geometry.band_normal_p95", "band normal dev p95 (deg)", "high"),
+    ("geometry.band_normal_mean", "band normal dev mean (deg)", "high"),
+    ("geometry.band_chamfer_ratio", "band Chamfer / Boolean's", "high"),
+    ("geometry.dihedral_seam_max", "seam dihedral max (deg)", "high"),
+    ("geometry.reference_dihedral_seam_max", "M_e's seam dihedral max (deg)", "info"),
+    ("geometry.boolean_dihedral_seam_max", "Boolean seam dihedral max (deg)", "info"),
+    ("geometry.coincident_deviation_mean", "deviation where M_e = M_o (deg)", "high"),
+    ("geometry.self_intersecting_pairs", "self-intersecting pairs", "high"),
+    ("geometry.removed_volume", "removed volume", "info"),
+    ("texture.seam_de_median", "seam dE00 median", "high"),
+    ("texture.seam_de_p95", "seam dE00 p95", "high"),
+    ("texture.ring_gap", "ring L* gap", "abs"),
+    ("texture.on_original_de_median", "dE00 to M_o where on M_o, median", "high"),
+    ("texture.on_original_de_p95", "dE00 to M_o where on M_o, p95", "high"),
+    ("texture.detail_kept", "detail kept", "low"),
+    ("quality.niqe_before", "NIQE before", "info"),
+    ("quality.niqe_after", "NIQE after", "high"),
+    ("seconds_total", "wall-clock (s)", "high"),
+    ("peak_rss_mb", "peak RSS (MB)", "high"),
+)
+
+
+def value(record: dict, key: str):
+    """``record``'s value at a dotted key (``metrics.`` implied for the metric groups), or None."""
+    node = record.get("metrics", {}) if key.split(".")[0] in ("geometry", "texture", "quality") else record
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    if isinstance(node, bool):
+        return float(node)
+    return node if isinstance(node, (int, float)) and math.isfinite(node) else None
+
+
+# ----------------------------------------------------------------------------------------
+# Pictures
+# ----------------------------------------------------------------------------------------
+
+def delta_e_map(after: np.ndarray, before: np.ndarray, covered: np.ndarray, top: float = 10.0) -> np.ndarray:
+    """Per-pixel CIEDE2000 between two renders as a colour map (blue 0 -> red ``top``), white elsewhere."""
+    de = delta_e2000(lab_from_srgb(after), lab_from_srgb(before))
+    t = np.clip(de / top, 0.0, 1.0)
+    rgb = np.stack([np.clip(2 * t, 0, 1), 1 - np.abs(2 * t - 1), np.clip(1 - 2 * t, 0, 1)], axis=-1)
+    return np.where(covered[..., None], rgb, 1.0).astype(np.float32)
+
+
+def _panel(image: np.ndarray, caption: str, height: int) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    img = np.clip(np.asarray(image, np.float32)[..., :3], 0, 1)
+    width = max(1, int(round(img.shape[1] * height / img.shape[0])))
+    pil = Image.fromarray((img * 255).astype(np.uint8)).resize((width, height), Image.LANCZOS)
+    draw = ImageDraw.Draw(pil)
+    draw.rectangle([0, 0, width, 13], fill=(255, 255, 255))
+    draw.text((3, 1), caption, fill=(0, 0, 0))
+    return np.asarray(pil, np.float32) / 255.0
+
+
+def contact_row(folder, renders: list[dict], height: int = ROW_HEIGHT) -> Path:
+    """``fidelity_row.png`` of a case: before | after | close-up | seam heat map | texture dE map."""
+    folder = Path(folder)
+    panels = []
+    for name, caption in (("before_reference.png", "before"), ("after_reference.png", "after")):
+        if (folder / name).is_file():
+            panels.append(_panel(read_image(folder / name), caption, height))
+    if renders:
+        r = renders[0]
+        panels.append(_panel(r["after"], "close-up (GLB)", height))
+        if (folder / "seam_heatmap_closeup.png").is_file():
+            panels.append(_panel(read_image(folder / "seam_heatmap_closeup.png"), "seam heat map", height))
+        panels.append(_panel(delta_e_map(r["after"], r["before"], r["covered"] & r["covered_before"]),
+                             "texture dE00 vs M_o", height))
+    row = np.concatenate(panels, axis=1) if panels else np.ones((height, height, 3), np.float32)
+    return write_image(folder / "fidelity_row.png", row)
+
+
+# ----------------------------------------------------------------------------------------
+# The suite's summary
+# ----------------------------------------------------------------------------------------
+
+def aggregate(records: list[dict]) -> dict:
+    """Per headline metric: median, worst value and worst case over the cases that have it."""
+    out = {}
+    for key, label, worse in HEADLINE:
+        vals = [(value(r, key), r["name"]) for r in records]
+        vals = [(v, n) for v, n in vals if v is not None]
+        if not vals:
+            continue
+        numbers = np.array([v for v, _ in vals], np.float64)
+        if worse == "low":
+            k = int(np.argmin(numbers))
+        elif worse == "abs":
+            k = int(np.argmax(np.abs(numbers)))
+        else:
+            k = int(np.argmax(numbers))
+        out[key] = {"label": label, "median": float(np.median(numbers)), "worst": float(numbers[k]),
+                    "worst_case": vals[k][1], "cases": len(vals)}
+    return out
+
+
+def badness(record: dict) -> float:
+    """A single number to sort cases by, worst first: failures, invalid output, then seam figures."""
+    if record.get("status") not in ("ok", "rejected"):
+        return 1e9
+    score = 0.0 if record.get("status") == "ok" else 1e6
+    if value(record, "geometry.valid") == 0.0:
+        score += 1e5
+    for key, scale in (("geometry.band_normal_p95", 8.0), ("geometry.dihedral_seam_max", 30.0),
+                       ("texture.seam_de_p95", 5.0), ("texture.on_original_de_p95", 3.0)):
+        v = value(record, key)
+        score += 0.0 if v is None else v / scale
+    return score
+
+
+def write_summary(out, records: list[dict], extra: dict | None = None) -> tuple[Path, Path]:
+    """``summary.json`` and ``index.html`` of a batch in ``out``."""
+    out = Path(out)
+    records = sorted(records, key=badness, reverse=True)
+    failures = [r["name"] for r in records if r.get("status") not in ("ok",)]
+    summary = {"cases": len(records), "failures": len(failures), "failed_cases": failures,
+               "metrics": aggregate(records), **(extra or {}), "records": records}
+    summary_path = write_json(out / "summary.json", summary)
+    return summary_path, write_html(out / "index.html", summary)
+
+
+def _cell(v) -> str:
+    if v is None:
+        return '<td data-v="">–</td>'
+    return f'<td data-v="{v:.6g}">{v:.3g}</td>'
+
+
+_SORT_JS = """
+document.querySelectorAll('th').forEach((th, col) => th.addEventListener('click', () => {
+  const body = th.closest('table').tBodies[0];
+  const rows = Array.from(body.rows);
+  const dir = th.dataset.dir === 'desc' ? 'asc' : 'desc';
+  document.querySelectorAll('th').forEach(h => delete h.dataset.dir);
+  th.dataset.dir = dir;
+  const key = r => { const v = r.cells[col].dataset.v; return v === '' || v === undefined ? NaN : parseFloat(v); };
+  rows.sort((a, b) => {
+    const x = key(a), y = key(b);
+    if (isNaN(x) && isNaN(y)) return a.cells[col].textContent.localeCompare(b.cells[col].textContent);
+    if (isNaN(x)) return 1; if (isNaN(y)) return -1;
+    return dir === 'desc' ? y - x : x - y;
+  });
+  rows.forEach(r => body.appendChild(r));
+}));
+"""
+
+
+def write_html(path, summary: dict) -> Path:
+    """The suite's page: aggregates, then one table row per case with its contact-sheet row."""
+    path = Path(path)
+    head = ["case", "status", "badness"] + [label for _, label, _ in HEADLINE] + ["pictures"]
+    rows = []
+    for r in summary["records"]:
+        picture = Path(r.get("folder", "")) / "fidelity_row.png"
+        rel = picture.relative_to(path.parent) if picture.is_absolute() and path.parent in picture.parents \
+            else picture
+        img = f'<img src="{html.escape(str(rel))}" height="{ROW_HEIGHT // 2}">' if picture.is_file() else ""
+        message = html.escape(str(r.get("message", "")))[:300]
+        cells = [f'<td data-v="">{html.escape(r["name"])}</td>',
+                 f'<td data-v="" title="{message}">{html.escape(r.get("status", "?"))}</td>',
+                 _cell(badness(r))] + [_cell(value(r, k)) for k, _, _ in HEADLINE] + [f"<td>{img}</td>"]
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    agg = "".join(f"<tr><td>{html.escape(m['label'])}</td><td>{m['median']:.3g}</td><td>{m['worst']:.3g}</td>"
+                  f"<td>{html.escape(m['worst_case'])}</td></tr>" for m in summary["metrics"].values())
+    page = f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>cm_mitsuba fidelity suite</title>
+<style>body{{font-family:sans-serif;font-size:13px}} table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:2px 5px;text-align:right}} th{{cursor:pointer;background:#eee}}
+td:first-child{{text-align:left}}</style></head><body>
+<h1>Fidelity suite: {summary['cases']} cases, {summary['failures']} not ok</h1>
+<h2>Medians and worst cases</h2>
+<table><thead><tr><th>metric</th><th>median</th><th>worst</th><th>worst case</th></tr></thead><tbody>{agg}</tbody></table>
+<h2>Cases (worst first; click a header to sort)</h2>
+<table><thead><tr>{''.join(f'<th>{html.escape(h)}</th>' for h in head)}</tr></thead>
+<tbody>{''.join(rows)}</tbody></table>
+<script>{_SORT_JS}</script></body></html>
+"""
+    with atomic_path(path) as tmp:
+        tmp.write_text(page)
+    return path
+
+
+def load_records(out) -> list[dict]:
+    """Every ``case.json`` under a batch folder."""
+    return [json.loads(p.read_text()) for p in sorted(Path(out).glob("*/case.json"))]

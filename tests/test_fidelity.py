@@ -1,0 +1,217 @@
+"""The fidelity suite and the batch runner: metrics read from files, failures isolated, Ray and not.
+
+The quick subset (three cases, fast settings) runs once for the module through
+``bench/fidelity.py`` (so the batch runner, the metrics and the report all run for real);
+the other tests reuse its case folders, copying them before corrupting anything.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cm_mitsuba.batch import BatchConfig, ray_available, run_batch
+from cm_mitsuba.fidelity import metrics as FM
+from cm_mitsuba.fidelity.cases import QUICK, suite_cases
+from cm_mitsuba.fidelity.report import value
+from cm_mitsuba.io import load_glb_parts, load_mesh, load_object, write_json, write_mesh
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fidelity")
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "fidelity.py"), "--quick", "--fast", "--no-ray",
+                          "--out", str(out)], capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    return out, json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def test_cases_cover_the_suite(shared_meshes):
+    cases = suite_cases(shared_meshes)
+    assert len(cases) >= 40
+    assert {c.mesh for c in cases} >= {"spot", "bob", "fish", "torus", "penguin", "cube", "capsule"}
+    assert {c.kind for c in cases if c.kind} == {"cylinder", "cone", "sphere", "box", "handle"}
+    assert {c.spot for c in cases} >= {"convex", "concave", "thin", "seam", "protrusion"}
+    assert sum(c.operation == "delete" for c in cases) >= 4 and any(c.mismatch for c in cases)
+    assert abs(sum(c.camera for c in cases) - len(cases) / 2) <= 1          # half have no camera
+    assert all("origin" not in c.spec["camera"] for c in cases if not c.camera)
+    for mesh in {c.mesh for c in cases}:    # a mesh's spots are apart
+        points = np.array([c.spec["fusion"]["point"] for c in cases if c.mesh == mesh])
+        assert np.min(np.linalg.norm(points[:, None] - points[None], axis=2) + 1e9 * np.eye(len(points))) > 0
+
+
+def test_quick_suite_writes_its_report(quick):
+    out, result = quick
+    assert result["cases"] == 3 and set(result["metrics"]) >= {"geometry.band_normal_p95", "texture.seam_de_median",
+                                                              "quality.niqe_after", "peak_rss_mb"}
+    summary = json.loads((out / "cases" / "summary.json").read_text())
+    assert [r["name"] for r in summary["records"]] and {r["name"] for r in summary["records"]} == set(QUICK)
+    page = (out / "cases" / "index.html").read_text()
+    assert all(name in page for name in QUICK) and "<script>" in page and "fidelity_row.png" in page
+    for record in summary["records"]:
+        assert record["status"] in ("ok", "rejected"), record
+        folder = Path(record["folder"])
+        assert (folder / "fidelity_row.png").is_file() and (folder / "case.json").is_file()
+        assert record["peak_rss_mb"] > 100 and record["seconds_total"] > 0
+        assert set(record["stages"]) >= {"render", "geometry", "texture"}
+        g = record["metrics"]["geometry"]
+        assert g["verbatim_far"] == 1.0 and g["far_faces"] > 0
+        assert g["boolean_band_normal_p95"] > g["band_normal_p95"] or record["status"] == "rejected"
+
+
+def _copy(quick, name: str, tmp_path) -> Path:
+    src = next(Path(r["folder"]) for r in json.loads((quick[0] / "cases" / "summary.json").read_text())["records"]
+               if r["name"] == name)
+    dst = tmp_path / name
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _original(folder: Path):
+    return load_object(json.loads((folder / "report.json").read_text())["spec"]["mesh"])
+
+
+def test_geometry_metrics_read_the_files(quick, tmp_path):
+    folder = _copy(quick, "cube-0", tmp_path)
+    original = _original(folder)
+    before = FM.geometry_metrics(FM.CaseFiles(folder), original)
+    assert before["valid"] and before["self_intersecting_pairs"] == 0
+    fused = load_mesh(folder / "geometry" / "fused.ply")
+    # damage the file: a far vertex moved, and a band face crossing the seam duplicated and tilted
+    v, f = fused.vertices.copy(), fused.faces.copy()
+    seam = np.load(folder / "geometry" / "seam_points.npy")
+    far = np.argmax(np.linalg.norm(v - seam.mean(0), axis=1))
+    v[far] += 0.05
+    near = np.argmin(np.linalg.norm(v[f].mean(1) - seam.mean(0), axis=1))
+    tri = v[f[near]]
+    c = tri.mean(0)
+    spike = c + 1.5 * np.cross(tri[1] - tri[0], tri[2] - tri[0]) / np.linalg.norm(np.cross(tri[1] - tri[0], tri[2] - tri[0]))
+    v = np.vstack([v, c - (spike - c), spike, c + (tri[0] - c) * 2.0])
+    f = np.vstack([f, [len(v) - 3, len(v) - 2, len(v) - 1]])
+    write_mesh(folder / "geometry" / "fused.ply", v, f)
+    after = FM.geometry_metrics(FM.CaseFiles(folder), original)
+    assert after["verbatim_far"] < 1.0
+    assert not after["valid"] and after["self_intersecting_pairs"] > 0
+    assert after["band_normal_p95"] >= before["band_normal_p95"]
+    # the Boolean as "result": its crease shows in every seam figure
+    shutil.copy(folder / "geometry" / "boolean.ply", folder / "geometry" / "fused.ply")
+    plain = FM.geometry_metrics(FM.CaseFiles(folder), original)
+    assert plain["dihedral_seam_max"] == pytest.approx(before["boolean_dihedral_seam_max"])
+    assert plain["dihedral_seam_max"] > before["dihedral_seam_max"] + 20
+    assert plain["band_normal_p95"] > 2 * before["band_normal_p95"]
+
+
+def test_texture_metrics_read_the_glb(quick, tmp_path):
+    import trimesh
+
+    folder = _copy(quick, "cube-0", tmp_path)
+    original = _original(folder)
+    parts = load_glb_parts(folder / "fused.glb")
+    seam = np.load(folder / "geometry" / "seam_points.npy")
+    fused = load_mesh(folder / "geometry" / "fused.ply")
+    views = FM.closeup_views(seam, fused.vertices, fused.faces, views=2, size=128)
+    good = FM.seam_figures(FM.render_closeups(parts, original, views, spp=8))
+    # the new material as a renderer that reads only the factors shows it (metallic 1, roughness 1)
+    new = parts["new"]
+    factors_only = dict(parts, new=type(new)(new.vertices, new.faces, uv=new.uv, texture=new.texture,
+                                             roughness=new.roughness, metallic=new.metallic))
+    assert new.metallic == 1.0 and new.metallic_roughness is not None
+    dark = FM.seam_figures(FM.render_closeups(factors_only, original, views, spp=8))
+    assert abs(dark["ring_gap"]) > 10 and abs(good["ring_gap"]) < 5
+    assert dark["seam_de_median"] > good["seam_de_median"]
+    # and the figures come from the file: a GLB whose new texture is inverted measures differently
+    scene = trimesh.load(folder / "fused.glb", force="scene", process=False)
+    mat = scene.geometry["new"].visual.material
+    from PIL import ImageOps
+
+    mat.baseColorTexture = ImageOps.invert(mat.baseColorTexture.convert("RGB"))
+    (folder / "fused.glb").write_bytes(scene.export(file_type="glb"))
+    inverted = FM.seam_figures(FM.render_closeups(load_glb_parts(folder / "fused.glb"), original, views, spp=8))
+    assert inverted["seam_de_median"] > good["seam_de_median"] + 5
+
+
+def test_missing_files_are_named(tmp_path):
+    (tmp_path / "geometry").mkdir()
+    with pytest.raises(ValueError, match="lacks geometry/fused.ply"):
+        FM.CaseFiles(tmp_path)
+
+
+# ----------------------------------------------------------------------------------------
+# The batch runner
+# ----------------------------------------------------------------------------------------
+
+def _small_spec(folder: Path, name: str) -> Path:
+    return write_json(folder / f"{name}.json", {
+        "mesh": "builtin:cube", "operation": "insert", "camera": {"origin": [2.4, 2.0, 2.8], "width": 32, "height": 32},
+        "fusion": {"kind": "cylinder", "direction": [0.3, 1.0, 0.2], "size": 0.2,
+                   "geometry": {"iterations": 30}, "texture": {"iterations": 30}}})
+
+
+@pytest.fixture
+def crashing(tmp_path, monkeypatch):
+    """Child processes (workers, Ray workers) segfault in run_case for specs named crash*.json."""
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(textwrap.dedent('''
+        import builtins, os, signal, sys
+        _real = builtins.__import__
+        def _import(name, *args, **kwargs):
+            module = _real(name, *args, **kwargs)
+            batch = sys.modules.get("cm_mitsuba.batch")
+            if batch is not None and hasattr(batch, "run_case") and not getattr(batch, "_crash_hooked", False):
+                batch._crash_hooked = True
+                honest = batch.run_case
+                def run_case(spec, *a, **k):
+                    if os.path.basename(str(spec)).startswith("crash"):
+                        os.kill(os.getpid(), signal.SIGSEGV)
+                    return honest(spec, *a, **k)
+                batch.run_case = run_case
+            return module
+        builtins.__import__ = _import
+    '''))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(hook), os.environ.get("PYTHONPATH", "")]))
+    return tmp_path
+
+
+def test_batch_without_ray_isolates_crashes_and_timeouts(crashing, tmp_path):
+    specs = [_small_spec(tmp_path, "good"), _small_spec(tmp_path, "crash"), _small_spec(tmp_path, "slow")]
+    out = tmp_path / "out"
+    cfg = BatchConfig(fast=True, metrics=False, ray=False, progress=False, timeout=120)
+    summary = run_batch(specs[:2], out, cfg)
+    status = {r["name"]: r["status"] for r in summary["records"]}
+    assert status == {"good": "ok", "crash": "crashed"} and summary["runner"] == "subprocess"
+    crash = next(r for r in summary["records"] if r["name"] == "crash")
+    assert "SIGSEGV" in crash["message"]
+    # a re-run skips the finished case, retries the crashed one; a timeout is recorded, not waited out
+    summary = run_batch(specs, out, BatchConfig(fast=True, metrics=False, ray=False, progress=False, timeout=3))
+    assert summary["ran"] == 2 and summary["skipped"] == 1
+    status = {r["name"]: r["status"] for r in summary["records"]}
+    assert status == {"good": "ok", "crash": "crashed", "slow": "timeout"}
+    assert (out / "index.html").is_file() and summary["failures"] == 2
+
+
+@pytest.mark.skipif(not ray_available(), reason="Ray is not installed (pip install cm_mitsuba[cluster])")
+def test_batch_on_local_ray(crashing, tmp_path):
+    specs = [_small_spec(tmp_path, "good"), _small_spec(tmp_path, "crash")]
+    cfg = BatchConfig(fast=True, metrics=False, ray=True, progress=False, timeout=300, cpus_per_task=1)
+    summary = run_batch(specs, tmp_path / "out", cfg)
+    status = {r["name"]: r["status"] for r in summary["records"]}
+    assert summary["runner"] == "ray" and status == {"good": "ok", "crash": "crashed"}
+    assert (tmp_path / "out" / "good" / "fused.glb").is_file()
+
+
+def test_batch_cli_bad_input(tmp_path, capsys):
+    from cm_mitsuba.cli import main
+
+    assert main(["batch", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert value({"metrics": {"geometry": {"valid": True}}}, "geometry.valid") == 1.0
