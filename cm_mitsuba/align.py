@@ -288,7 +288,7 @@ def _starting_rotations(src: _Cloud, tgt: _Cloud, count: int, rng: np.random.Gen
 
 def align_similarity(source_v, source_f, target_v, target_f, n_starts: int = 64, trim: float = 0.9,
                      seed: int = 0, samples: int = 20000, inlier_tol: float = 0.01,
-                     max_rms: float = 0.005, min_inliers: float = 0.5,
+                     max_rms: float = 0.015, min_inliers: float = 0.5,
                      source_colors=None, target_colors=None) -> Alignment:
     """The similarity that lays the source mesh (M_e) onto the target mesh (M_o).
 
@@ -309,7 +309,8 @@ def align_similarity(source_v, source_f, target_v, target_f, n_starts: int = 64,
     Raises :class:`AlignmentError` on empty, non-finite or degenerate meshes, bad
     parameters, and when even the best fit leaves the meshes apart (rms above ``max_rms``
     or fewer inliers than ``min_inliers``).  Measured on re-tessellated procedural edits
-    the rms is 0.03-0.05% of the diagonal and the inlier share above 0.95; unrelated
+    the rms is 0.03-0.05% of the diagonal and the inlier share above 0.95 (a generator 1% off
+    the kept surface: 0.6-0.7% and 0.64); unrelated
     shapes (capsule, torus or Spot onto a box) give 1.6-2.1% and 0.12-0.20.
     """
     sv, sf = _checked_mesh(source_v, source_f, "source mesh")
@@ -359,3 +360,30 @@ def align_similarity(source_v, source_f, target_v, target_f, n_starts: int = 64,
             f"{inliers:.0%} of the sample pairs are inliers (need {min_inliers:.0%}); check that the "
             "source shows the same object, or relax max_rms / min_inliers")
     return Alignment(float(scale), rot, translation, float(rms_world), inliers)
+
+
+#: Share of the reference's surface that must lie near the original once aligned (an edit
+#: changes a part; most of the generated mesh is the object itself).
+MIN_OVERLAP = 0.25
+
+
+def check_overlap(reference_v, reference_f, original_v, original_f, what: str = "the reference mesh",
+                  tol: float = 0.02, samples: int = 4000) -> float:
+    """The share of the reference's surface within ``tol`` (x the original's diagonal) of the
+    original's; AlignmentError naming the measured overlap when it is below :data:`MIN_OVERLAP`
+    (a reference in another frame, or one that alignment could not fit)."""
+    import igl
+
+    from .mesh import sample_surface
+
+    rv, rf = _checked_mesh(reference_v, reference_f, what)
+    ov, of = _checked_mesh(original_v, original_f, "the original mesh")
+    diag = float(np.linalg.norm(ov.max(0) - ov.min(0)))
+    points = sample_surface(rv, rf, samples, seed=0).points
+    d = np.sqrt(igl.point_mesh_squared_distance(points, ov, of)[0])
+    share = float((d < tol * diag).mean())
+    if share < MIN_OVERLAP:
+        raise AlignmentError(f"{what} overlaps the original only {100 * share:.0f}% (median distance "
+                             f"{np.median(d) / diag:.2f} of the original's diagonal): it is not in the original's "
+                             "frame; align it first (cm-mitsuba edit does) or check that it is the right mesh")
+    return share

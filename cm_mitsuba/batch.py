@@ -181,7 +181,11 @@ def _subprocess_case(spec: Path, folder: Path, cfg: BatchConfig) -> dict:
 
 
 def _ray_cases(todo: list[tuple[Path, Path]], cfg: BatchConfig, bar) -> list[dict]:
-    """Every case as one Ray task (a local instance unless ``cfg.address``)."""
+    """Every case as one Ray task (a local instance unless ``cfg.address``).
+
+    Only as many tasks as the cluster can run at once are in flight, so a task's time since
+    submission is its running time and ``cfg.timeout`` applies to each case, not to its wait.
+    """
     import ray
 
     started_here = not ray.is_initialized()
@@ -189,30 +193,39 @@ def _ray_cases(todo: list[tuple[Path, Path]], cfg: BatchConfig, bar) -> list[dic
         ray.init(address=cfg.address, include_dashboard=False, log_to_driver=False,
                  runtime_env={"env_vars": {"CM_MITSUBA_THREADS": str(cfg.cpus_per_task)}})
     task = ray.remote(num_cpus=cfg.cpus_per_task, max_retries=0)(run_case)
-    pending = {task.remote(str(spec), str(folder), cfg.fast, cfg.metrics, cfg.scorers): (spec, folder, time.time())
-               for spec, folder in todo}
+    slots = max(1, int(ray.cluster_resources().get("CPU", 1) // cfg.cpus_per_task))
+    queue = list(todo)
+    pending: dict = {}
     records = []
+
+    def finish(spec, folder, record):
+        records.append(record)
+        if bar is not None:
+            bar.update(1)
+
     try:
-        while pending:
+        while queue or pending:
+            while queue and len(pending) < slots:
+                spec, folder = queue.pop(0)
+                ref = task.remote(str(spec), str(folder), cfg.fast, cfg.metrics, cfg.scorers)
+                pending[ref] = (spec, folder, time.time())
             done, _ = ray.wait(list(pending), num_returns=1, timeout=5.0)
             now = time.time()
             for ref in done:
                 spec, folder, t0 = pending.pop(ref)
                 try:
-                    records.append(ray.get(ref))
+                    finish(spec, folder, ray.get(ref))
                 except (ray.exceptions.WorkerCrashedError, ray.exceptions.RayTaskError,
                         ray.exceptions.TaskCancelledError) as exc:
                     status = "crashed" if isinstance(exc, ray.exceptions.WorkerCrashedError) else "failed"
-                    records.append(_failed(case_name(spec), spec, folder, status,
-                                           f"Ray: {str(exc).strip().splitlines()[0][:300]}", now - t0))
-                bar.update(1) if bar is not None else None
+                    finish(spec, folder, _failed(case_name(spec), spec, folder, status,
+                                                 f"Ray: {str(exc).strip().splitlines()[0][:300]}", now - t0))
             for ref, (spec, folder, t0) in list(pending.items()):
                 if now - t0 > cfg.timeout:
                     ray.cancel(ref, force=True)
                     pending.pop(ref)
-                    records.append(_failed(case_name(spec), spec, folder, "timeout",
-                                           f"stopped after {cfg.timeout:g} s", now - t0))
-                    bar.update(1) if bar is not None else None
+                    finish(spec, folder, _failed(case_name(spec), spec, folder, "timeout",
+                                                 f"stopped after {cfg.timeout:g} s", now - t0))
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)

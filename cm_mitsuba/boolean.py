@@ -167,13 +167,75 @@ def _range_pairs(first: np.ndarray, end: np.ndarray, max_pairs: int = 2_000_000)
         start = min(stop, n)
 
 
-def self_intersecting_face_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def _box_pairs(lo: np.ndarray, hi: np.ndarray, tol: float, interest: np.ndarray | None = None):
+    """Chunks ``(i, j)``, i < j, of the boxes that overlap (within ``tol``), at least one of each
+    pair in ``interest`` if given: a uniform grid of cells about twice the median box, boxes
+    listed under every cell they touch, each pair taken once, in the cell of its overlap's corner."""
+    n = len(lo)
+    if n < 2:
+        return
+    if interest is not None:
+        # only boxes near the boxes of interest can pair with them
+        if not interest.any():
+            return
+        reach = np.all((lo <= hi[interest].max(axis=0) + tol) & (hi >= lo[interest].min(axis=0) - tol), axis=1)
+        sub = np.flatnonzero(reach)
+        if len(sub) < n:
+            for a, b in _box_pairs(lo[sub], hi[sub], tol, interest[sub]):
+                yield sub[a], sub[b]
+            return
+    extent = np.maximum((hi - lo).max(axis=1), tol)
+    cell = 2.0 * float(np.median(extent)) or 1.0
+    origin = lo.min(axis=0)
+    c_lo = np.floor((lo - tol - origin) / cell).astype(np.int64)
+    c_hi = np.floor((hi + tol - origin) / cell).astype(np.int64)
+    span = c_hi - c_lo + 1
+    dims = c_hi.max(axis=0) + 2
+    count = span.prod(axis=1)
+    # big boxes (many cells) are paired with everything by a direct box test instead
+    big = count > 27
+    small = np.flatnonzero(~big)
+    owner = np.repeat(small, count[small])
+    start = np.repeat(np.cumsum(count[small]) - count[small], count[small])
+    k = np.arange(len(owner)) - start                       # which of its cells this entry is
+    sp = span[owner]
+    offset = np.stack([k % sp[:, 0], (k // sp[:, 0]) % sp[:, 1], k // (sp[:, 0] * sp[:, 1])], axis=1)
+    c = c_lo[owner] + offset
+    key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+    if interest is not None:   # only cells that hold a box of interest
+        key_interest = np.unique(key[interest[owner]])
+        keep = np.isin(key, key_interest)
+        owner, key = owner[keep], key[keep]
+        c = c[keep]
+    order = np.argsort(key, kind="stable")
+    owner, key, c = owner[order], key[order], c[order]
+    group_end = np.searchsorted(key, key, side="right")
+    for i, j in _range_pairs(np.arange(len(owner)) + 1, group_end):
+        a, b = np.minimum(owner[i], owner[j]), np.maximum(owner[i], owner[j])
+        # a pair is listed by the one cell holding the lower corner of the two boxes' overlap
+        keep = np.all(c[i] == np.maximum(c_lo[a], c_lo[b]), axis=1) & (a != b)
+        if interest is not None:
+            keep &= interest[a] | interest[b]
+        a, b = a[keep], b[keep]
+        overlap = np.all((lo[b] <= hi[a] + tol) & (lo[a] <= hi[b] + tol), axis=1)
+        yield a[overlap], b[overlap]
+    for g in np.flatnonzero(big):
+        others = np.flatnonzero(np.all((lo <= hi[g] + tol) & (lo[g] <= hi + tol), axis=1))
+        others = others[(others != g) & (big[others] <= (others > g))]    # big-big pairs once
+        if interest is not None:
+            others = others[interest[others] | interest[g]]
+        yield np.minimum(g, others), np.maximum(g, others)
+
+
+def self_intersecting_face_pairs(vertices: np.ndarray, faces: np.ndarray,
+                                 among: np.ndarray | None = None) -> np.ndarray:
     """Index pairs (P,2) of faces that intersect each other without sharing a vertex.
 
-    Broad phase: sweep-and-prune of face bounding boxes along x, then y/z box overlap;
-    narrow phase: a vectorised separating-axis triangle test with a touching tolerance
-    of 1e-9 of the bounding-box diagonal. Pairs that share a vertex are not tested, so
-    a fold between neighbouring faces is not reported.
+    Broad phase: a uniform grid of face bounding boxes (:func:`_box_pairs`); narrow phase: a
+    vectorised separating-axis triangle test with a touching tolerance of 1e-9 of the
+    bounding-box diagonal. Pairs that share a vertex are not tested, so a fold between
+    neighbouring faces is not reported. ``among`` (F,) bool limits the search to pairs with
+    at least one of those faces (the part of a mesh that changed), which is much faster.
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -181,19 +243,14 @@ def self_intersecting_face_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.
     diag = float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 1.0
     tol = 1e-9 * (diag or 1.0)
     lo, hi = tri.min(1), tri.max(1)
-    order = np.argsort(lo[:, 0], kind="stable")
-    lo, hi, fs, tri = lo[order], hi[order], f[order], tri[order]
-    end = np.searchsorted(lo[:, 0], hi[:, 0] + tol, side="right")
     found = []
-    for i, j in _range_pairs(np.arange(len(fs)) + 1, end):
-        keep = np.all((lo[j, 1:] <= hi[i, 1:] + tol) & (lo[i, 1:] <= hi[j, 1:] + tol), axis=1)
-        i, j = i[keep], j[keep]
-        shares = (fs[i][:, :, None] == fs[j][:, None, :]).any(axis=(1, 2))
+    for i, j in _box_pairs(lo, hi, tol, None if among is None else np.asarray(among, bool)):
+        shares = (f[i][:, :, None] == f[j][:, None, :]).any(axis=(1, 2))
         i, j = i[~shares], j[~shares]
         hit = _triangle_pairs_intersect(tri[i], tri[j], tol)
-        found.append(np.stack([order[i[hit]], order[j[hit]]], axis=1))
+        found.append(np.stack([i[hit], j[hit]], axis=1))
     pairs = np.concatenate(found) if found else np.zeros((0, 2), np.int64)
-    return np.sort(pairs, axis=1)
+    return np.unique(np.sort(pairs, axis=1), axis=0) if len(pairs) else pairs
 
 
 def _directed_edges(f: np.ndarray) -> np.ndarray:
@@ -211,10 +268,19 @@ def _where(points: np.ndarray) -> str:
 
 def _edge_report(f: np.ndarray) -> tuple[int, int, int]:
     """(boundary edges, non-manifold edges, manifold edges whose two faces agree in direction)."""
-    he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    und, und_counts = np.unique(np.sort(he, axis=1), axis=0, return_counts=True)
-    _, dir_counts = np.unique(he, axis=0, return_counts=True)
-    return int((und_counts == 1).sum()), int((und_counts > 2).sum()), int((dir_counts > 1).sum())
+    he = _directed_edges(np.asarray(f, np.int64))
+    n = int(he.max()) + 1 if len(he) else 1
+    und_keys, und_counts = np.unique(_edge_keys(np.sort(he, axis=1), n), return_counts=True)
+    dir_keys, dir_counts = np.unique(_edge_keys(he, n), return_counts=True)
+    # an edge of two faces that run it the same way; edges of more faces are non-manifold instead
+    manifold = und_keys[und_counts == 2]
+    twice = dir_keys[dir_counts > 1]
+    twice_und = np.minimum(twice // n, twice % n) * n + np.maximum(twice // n, twice % n)
+    return int((und_counts == 1).sum()), int((und_counts > 2).sum()), int(np.isin(twice_und, manifold).sum())
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -242,12 +308,12 @@ def mesh_defects(vertices: np.ndarray, faces: np.ndarray,
     defects = []
     boundary, nonmanifold, misoriented = _edge_report(f)
     if boundary:
-        defects.append(f"open boundary: {boundary} boundary edges (the surface has holes; "
+        defects.append(f"open boundary: {_count(boundary, 'boundary edge')} (the surface has holes; "
                        "close it, e.g. fill the holes, before a Boolean)")
     if nonmanifold:
-        defects.append(f"non-manifold edges: {nonmanifold} edges are shared by more than two faces")
+        defects.append(f"non-manifold edges: {_count(nonmanifold, 'edge')} shared by more than two faces")
     if misoriented:
-        defects.append(f"inconsistent orientation: {misoriented} edges are traversed in the same "
+        defects.append(f"inconsistent orientation: {_count(misoriented, 'edge')} traversed in the same "
                        "direction by both faces (re-orient the faces consistently)")
     if not defects:
         diag = float(np.linalg.norm(v.max(0) - v.min(0)))
@@ -309,8 +375,7 @@ def new_defects(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.n
     if misoriented:
         defects.append(f"inconsistent orientation: {misoriented} edges traversed twice in one direction")
     if check_self_intersections:
-        pairs = self_intersecting_face_pairs(v, f)
-        pairs = pairs[~kept[pairs].all(axis=1)]
+        pairs = self_intersecting_face_pairs(v, f, among=~kept)
         if len(pairs):
             defects.append(f"self-intersecting: {len(pairs)} face pairs (e.g. faces {pairs[0, 0]} and "
                            f"{pairs[0, 1]} at {_where(v[f[pairs[0]]])})")
@@ -903,7 +968,7 @@ def boolean_merge(original, region, operation: str = "union", *,
 
 
 def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float,
-                max_rounds: int = 12) -> tuple[np.ndarray, np.ndarray]:
+                max_rounds: int = 12, where=None) -> tuple[np.ndarray, np.ndarray]:
     """The mesh with edges longer than ``max_edge`` split at their midpoints until none is (shape unchanged).
 
     An edited-region mesh M_r often has long triangles (a cylinder's sides): the
@@ -911,6 +976,8 @@ def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float,
     vertices need not survive bit for bit, so it is refined before the Boolean.
     Every face next to a split edge is re-triangulated with it (1, 2 or 3 split
     edges per face), so the result stays conforming: no T-junctions, still closed.
+    ``where`` (a callable from (E,3) edge midpoints to (E,) bool) limits the splits to
+    edges it accepts, e.g. those near the other mesh, where the band will be.
     """
     if not max_edge > 0:
         raise ValueError(f"refine_mesh needs max_edge > 0, got {max_edge}")
@@ -922,6 +989,8 @@ def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float,
         edges, inverse = np.unique(keys, axis=0, return_inverse=True)
         length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
         long = length > max_edge
+        if where is not None and long.any():
+            long[long] = where(0.5 * (v[edges[long, 0]] + v[edges[long, 1]]))
         if not long.any():
             break
         mid = np.full(len(edges), -1)

@@ -125,7 +125,7 @@ def rig(points: np.ndarray, n_views: int = 8, elevations: tuple[float, ...] = (1
             if np.linalg.norm(up) < 1e-6:
                 up = ex
             views.append(View(tuple(origin), tuple(sphere.center), tuple(up / np.linalg.norm(up)), fov,
-                              int(w), int(h), crop, near_clip=max(1e-4, 0.01 * (distance - sphere.radius)),
+                              int(w), int(h), crop, near_clip=max(1e-4 * distance, 0.01 * (distance - sphere.radius)),
                               far_clip=10 * (distance + sphere.radius)))
     return views
 

@@ -53,14 +53,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/fuse"), help="output folder")
     _common(p)
 
-    p = sub.add_parser("render", help="render a mesh file (PBR shaded, albedo, normals) to PNGs",
+    p = sub.add_parser("render", help="render a mesh file (PBR shaded, albedo, normals) or a scene XML to PNGs",
                        description="Render a mesh (OBJ/PLY/GLB/glTF/STL/OFF) or a built-in object with "
-                                   "Mitsuba through the package's PBR and mesh passes.")
-    p.add_argument("mesh", help="mesh file, or builtin:cube / builtin:sphere")
+                                   "Mitsuba through the package's PBR and mesh passes; or a Mitsuba scene XML "
+                                   "(one the package wrote, e.g. scene_edited.xml, or any other) through its own "
+                                   "sensor, integrator and lights.")
+    p.add_argument("mesh", help="mesh file, builtin:cube / builtin:sphere, or a scene .xml")
     p.add_argument("--out", type=Path, default=Path("out/render"), help="output folder")
-    p.add_argument("--size", type=int, default=512, help="image size in pixels (default 512)")
-    p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
-    p.add_argument("--views", type=int, default=1, help="number of views (default 1)")
+    p.add_argument("--size", type=int, default=None, help="image size in pixels (meshes; default 512)")
+    p.add_argument("--spp", type=int, default=None, help="samples per pixel (default 64; a scene's own sampler's)")
+    p.add_argument("--views", type=int, default=1, help="number of views (meshes; default 1)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a scene's <default> value, e.g. --param res=128 (repeatable)")
     _common(p)
 
     p = sub.add_parser("batch", help="run many edit specs (on Ray when installed), measure them, write a summary",

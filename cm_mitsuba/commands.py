@@ -8,18 +8,20 @@ from pathlib import Path
 import numpy as np
 
 from . import cameras, objects
-from .io import InputError, load_mesh, load_object, write_image, write_json
+from .io import InputError, load_glb_parts, load_mesh, load_object, write_image, write_json
 from .render import mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
 
 
-def render_views(mesh: objects.TexturedMesh, out: Path, views: list[cameras.View], spp: int,
+def render_views(parts: list[objects.TexturedMesh], out: Path, views: list[cameras.View], spp: int,
                  prefix: str = "") -> list[str]:
-    """Shaded, albedo and normal PNGs of ``mesh`` for each view; returns the files written."""
+    """Shaded, albedo and normal PNGs of the meshes (each with its own material) for each view."""
     written = []
-    mi_mesh = mitsuba_mesh(mesh)
+    mi_meshes = [mitsuba_mesh(p) for p in parts]
+    v = np.vstack([p.vertices for p in parts])
+    f = np.vstack([p.faces + o for p, o in zip(parts, np.cumsum([0] + [len(p.vertices) for p in parts[:-1]]))])
     for k, view in enumerate(views):
-        pbr = render_pbr(mi_mesh, view, spp=spp)
-        aov = render_mesh_pass(mesh.vertices, mesh.faces, view)
+        pbr = render_pbr(mi_meshes, view, spp=spp)
+        aov = render_mesh_pass(v, f, view)
         tag = f"{prefix}view{k}"
         written.append(str(write_image(out / f"{tag}_shaded.png", to_srgb(pbr["rgb"]))))
         written.append(str(write_image(out / f"{tag}_albedo.png", to_srgb(pbr["albedo"]))))
@@ -28,16 +30,49 @@ def render_views(mesh: objects.TexturedMesh, out: Path, views: list[cameras.View
 
 
 def render(args: argparse.Namespace) -> dict:
-    mesh = load_object(args.mesh)
+    """Render a mesh file, a glTF (each mesh with its own material, as a glTF viewer shows it), a
+    built-in object, or a Mitsuba scene XML (through its own sensor, integrator and lights)."""
+    if Path(args.mesh).suffix.lower() == ".xml":
+        return render_scene_file(args)
+    args.size = 512 if args.size is None else args.size
+    args.spp = 64 if args.spp is None else args.spp
     if args.size < 8 or args.spp < 1 or args.views < 1:
         raise InputError("render needs --size >= 8, --spp >= 1 and --views >= 1")
-    views = cameras.rig(mesh.vertices, n_views=args.views, elevations=(25.0,), resolution=args.size,
-                        azimuth_offset=30.0)
-    files = render_views(mesh, args.out, views, args.spp)
-    report = {"mesh": args.mesh, "vertices": len(mesh.vertices), "faces": len(mesh.faces), "files": files}
+    gltf = Path(args.mesh).suffix.lower() in (".glb", ".gltf")
+    parts = list(load_glb_parts(args.mesh).values()) if gltf else [load_object(args.mesh)]
+    points = np.vstack([p.vertices for p in parts])
+    views = cameras.rig(points, n_views=args.views, elevations=(25.0,), resolution=args.size, azimuth_offset=30.0)
+    files = render_views(parts, args.out, views, args.spp)
+    report = {"mesh": args.mesh, "parts": len(parts), "vertices": int(sum(len(p.vertices) for p in parts)),
+              "faces": int(sum(len(p.faces) for p in parts)), "files": files}
     write_json(args.out / "render.json", report)
     if not args.json:
         print(f"wrote {len(files)} images to {args.out}")
+    return report
+
+
+def render_scene_file(args: argparse.Namespace) -> dict:
+    """``cm-mitsuba render SCENE.xml``: the scene's first sensor to ``OUT/<scene name>.png``."""
+    from .scene import load_scene, render_scene
+
+    params = {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise InputError(f"--param {item!r}: give NAME=VALUE, e.g. --param res=128")
+        params[name] = value
+    if args.spp is not None and args.spp < 1:
+        raise InputError("render needs --spp >= 1")
+    scene = load_scene(args.mesh, params)
+    if not scene.sensors():
+        raise InputError(f"scene {args.mesh} has no sensor to render from; add a <sensor>")
+    image = to_srgb(render_scene(scene, args.spp))
+    file = write_image(args.out / f"{Path(args.mesh).stem}.png", image)
+    report = {"scene": str(args.mesh), "shapes": [s.id() for s in scene.shapes()], "size": list(image.shape[:2]),
+              "files": [str(file)]}
+    write_json(args.out / "render.json", report)
+    if not args.json:
+        print(f"wrote {file}")
     return report
 
 
@@ -52,7 +87,7 @@ def metrics(args: argparse.Namespace) -> dict:
         if band.shape != (len(result.vertices),):
             raise InputError(f"--band mask has {band.shape} entries; the result has {len(result.vertices)} vertices")
     boolean = load_mesh(args.boolean).vertices if args.boolean else None
-    original = load_mesh(args.original) if args.original else None
+    original = load_object(args.original) if args.original else None
     report = seam_metrics(result.vertices, result.faces, band, reference.vertices, reference.faces,
                           boolean_vertices=boolean, original_vertices=None if original is None else original.vertices,
                           seed=args.seed)
@@ -65,26 +100,41 @@ def metrics(args: argparse.Namespace) -> dict:
 
 
 def glb_texture_metrics(path, original: objects.TexturedMesh | None = None, seed: int = 0) -> dict:
-    """Texture seam metrics of a fused GLB: ΔE2000 across the seam, colour-distribution distance,
-    and (given the original) whether the preserved texels are bit-identical to it."""
+    """Texture seam metrics of a fused GLB (parts 'preserved' and 'new'): first as seen, in renders
+    of the GLB by glTF's rules next to the original (:mod:`cm_mitsuba.texture_seam`; needs the
+    original), then on surface samples (CIEDE2000 across the seam, colour-distribution distance),
+    and whether the preserved texels are bit-identical to the original's."""
     from .export import load_glb_back
-    from .texture_fuse import sample_faces
+    from .mesh import sample_surface
     from .texture_metrics import distribution_distance, seam_delta_e
     from .texture_regions import transfer_colors
 
     parts = load_glb_back(path)
     if not {"preserved", "new"} <= set(parts):
         return {}
+    out = {}
+    if original is not None:
+        from .texture_seam import closeup_views, render_closeups, seam_figures
+
+        # the seam: where the two parts meet (positions they share)
+        shared = np.isin(parts["new"].vertices.view(np.dtype((np.void, 24))),
+                         parts["preserved"].vertices.view(np.dtype((np.void, 24))))
+        seam = parts["new"].vertices[shared.ravel()]
+        if len(seam):
+            v = np.vstack([parts["preserved"].vertices, parts["new"].vertices])
+            f = np.vstack([parts["preserved"].faces, parts["new"].faces + len(parts["preserved"].vertices)])
+            figures = seam_figures(render_closeups(parts, original, closeup_views(seam, v, f), spp=256))
+            out.update({f"rendered_{k}": x for k, x in figures.items()})
     points, colors = {}, {}
     for name in ("preserved", "new"):
         part = parts[name]
-        points[name], _ = sample_faces(part.vertices, part.faces, 6000, seed)
+        points[name] = sample_surface(part.vertices, part.faces, 6000, seed).points
         colors[name] = transfer_colors(points[name], part)
     seam = seam_delta_e(points["new"], colors["new"], points["preserved"], colors["preserved"])
-    out = {"texture_seam_de2000_median": seam["median"], "texture_seam_de2000_p95": seam["p95"],
-           "texture_distribution_distance": distribution_distance(colors["new"], colors["preserved"])}
+    out.update({"texture_seam_de2000_median": seam["median"], "texture_seam_de2000_p95": seam["p95"],
+                "texture_distribution_distance": distribution_distance(colors["new"], colors["preserved"])})
     if original is not None and original.texture is not None and parts["preserved"].texture is not None:
-        same = np.round(original.texture * 255).astype(np.uint8)
+        same = np.round(original.texture.astype(np.float64) * 255).astype(np.uint8)
         out["preserved_texels_identical"] = bool(np.array_equal(
             same, np.round(parts["preserved"].texture * 255).astype(np.uint8)))
     return out
@@ -100,28 +150,45 @@ def edit(args: argparse.Namespace) -> dict:
     result = run_edit(spec, out, progress=not args.quiet, fast=args.fast)
     if not args.json:
         print(f"edit: wrote {len(result.files)} files and report.json to {out}")
+        if "scene_edited" in result.report:
+            print(f"edited scene: {result.report['scene_edited']}")
     return result.report
 
 
+#: What ``cm-mitsuba fuse`` writes into its output folder (fnmatch patterns)
+FUSE_OUTPUTS = ("fused.ply", "fused.obj", "fused.glb", "boolean.ply", "band.npy", "seam_points.npy",
+                "geometry.json", "loss_curve.png", "views/*")
+
+
 def fuse(args: argparse.Namespace) -> dict:
+    """Boolean + Poisson geometry blending of three mesh files; see ``cm-mitsuba fuse --help``."""
+    from .align import check_overlap
     from .boolean import clean_mesh, orient_outward
     from .errors import InvalidResult
     from .geometry_blend import BlendConfig, fuse_geometry
     from .geometry_outputs import rejection_message, save_geometry_outputs
+    from .io import check_output_folder, mesh_inputs, protected
 
-    meshes = [load_mesh(p) for p in (args.original, args.region, args.reference)]
+    if args.iterations < 0:
+        raise InputError("--iterations must be >= 0")
+    paths = [args.original, args.region, args.reference]
+    meshes = [load_mesh(p) for p in paths]
+    inputs = [q for p in paths for q in mesh_inputs(p)]
+    check_output_folder(args.out, inputs, FUSE_OUTPUTS)
     original, region, reference = (clean_mesh(m.vertices, m.faces) for m in meshes)
     f_ref, flipped = orient_outward(*reference)
     reference = (reference[0], f_ref)
-    if args.iterations < 0:
-        raise InputError("--iterations must be >= 0")
+    check_overlap(*reference, *original, "the reference mesh")
     cfg = BlendConfig(iterations=args.iterations, progress=not args.quiet, seed=args.seed)
-    boolean, blend = fuse_geometry(original, region, reference, args.operation, cfg)
-    report = save_geometry_outputs(args.out, boolean, blend, reference, original)
+    with protected(inputs):
+        boolean, blend = fuse_geometry(original, region, reference, args.operation, cfg)
+        report = save_geometry_outputs(args.out, boolean, blend, reference, original)
     if flipped:
         report["notes"].insert(0, f"reference: re-oriented {flipped} of {len(f_ref)} faces that were wound inward")
     for note in report["notes"]:
         print(f"fuse: note: {note}", file=sys.stderr)
+    if blend.interrupted:
+        raise KeyboardInterrupt        # the best mesh so far is written (geometry.json says interrupted)
     if blend.rejected:
         raise InvalidResult(rejection_message(report))
     if not args.json:

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import Failure
+from .gltf import glb_problems
 from .io import InputError, atomic_path, load_glb_parts, write_image
 from .mesh import vertex_normals
 from .objects import TexturedMesh
@@ -280,6 +282,36 @@ def _check_image(image, name: str, channels: tuple[int, ...]) -> np.ndarray:
     return img
 
 
+def pbr_factors(image: np.ndarray, uv: np.ndarray, roughness: float, metallic: float
+                ) -> tuple[np.ndarray | None, float, float]:
+    """The metallic-roughness texture and factors to write for a part whose faces have corner UVs ``uv``.
+
+    glTF multiplies the texture's G (roughness) and B (metallic) by the factors, and viewers
+    that ignore the texture show the factors alone; so a channel that is constant where the
+    part's faces sample it is written as its factor (its texels set to 1), and a texture
+    whose channels are both constant is not written at all. Constant means within half an
+    8-bit step; the texels the faces never sample (an atlas's empty space) do not count.
+    """
+    from .texture_regions import sample_texture
+
+    if image is None:
+        return None, float(roughness), float(metallic)
+    corners = np.asarray(uv, np.float64).reshape(-1, 3, 2)
+    points = np.concatenate([corners.reshape(-1, 2), corners.mean(axis=1)])
+    seen = sample_texture(image, points)
+    out, factors = np.array(image, np.float32), [float(roughness), float(metallic)]
+    constant = []
+    for k, channel in enumerate((1, 2)):
+        values = seen[:, channel] * factors[k]
+        if np.ptp(values) <= 0.5 / 255:
+            factors[k] = float(np.round(np.median(values), 6))
+            out[..., channel] = 1.0
+            constant.append(True)
+        else:
+            constant.append(False)
+    return (None if all(constant) else out), factors[0], factors[1]
+
+
 def _preserved_part(v, f, regions: TextureRegions, original: TexturedMesh, bake_size: int) -> _Part:
     faces = f[regions.preserved_faces]
     if original.texture is not None:
@@ -408,15 +440,19 @@ def export_glb(path, fused_vertices, fused_faces, regions: TextureRegions, origi
     scene = trimesh.Scene()
     for part in parts:
         pv, pn, pf, puv = _vertices_of_corners(v, normals, part.faces, part.uv)
+        mr_image, roughness, metallic = pbr_factors(part.metallic_roughness, part.uv, part.roughness, part.metallic)
         material = trimesh.visual.material.PBRMaterial(
             name=part.name, baseColorTexture=_pil8(part.base_color),
-            metallicRoughnessTexture=_pil8(part.metallic_roughness),
-            roughnessFactor=float(part.roughness), metallicFactor=float(part.metallic))
+            metallicRoughnessTexture=None if mr_image is None else _pil8(mr_image),
+            roughnessFactor=roughness, metallicFactor=metallic)
         mesh = trimesh.Trimesh(pv, pf, vertex_normals=pn, process=False,
                                visual=trimesh.visual.TextureVisuals(uv=puv, material=material))
         scene.add_geometry(mesh, geom_name=part.name, node_name=part.name)
     with atomic_path(path) as tmp:
         tmp.write_bytes(scene.export(file_type="glb", include_normals=True))
+        problems = glb_problems(tmp)        # never put a broken GLB in place
+        if problems:
+            raise Failure(f"the GLB written for {path.name} is malformed: {'; '.join(problems[:3])}")
     result = GLBExport(path, {p.name: len(p.faces) for p in parts})
 
     # ---------------- side files ----------------

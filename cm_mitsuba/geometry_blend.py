@@ -18,6 +18,7 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 
+import igl
 import numpy as np
 import drjit as dr
 import mitsuba as mi
@@ -29,7 +30,7 @@ from .cameras import View, rig
 from .errors import InvalidResult
 from .mesh import checked_arrays, vertex_normals
 from .poisson import poisson_blend
-from .region import EPS1_FRACTION, IntersectionRegions, intersection_regions
+from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .render import render_mesh_pass
 from .remesh import edge_lengths, project_to_sdf, remesh_band
 from .sdfgrid import SDFGrid
@@ -54,7 +55,8 @@ class BlendConfig:
     falloff: float = 0.4              # fraction of eps1 over which the SDF's freedom fades to 0
     warm_start: bool = True           # initialise the band's SDF as a blend of M_t's and M_e's
     remesh_iterations: int = 4
-    bind_every: int = 250             # bind the mesh (and keep the best) every so many iterations
+    bind_every: int = 250             # keep the grid of the lowest recent loss, checked every so many steps
+    settle: bool = True               # put the band back on M_t where M_e keeps its shape (see settle)
     seed: int = 0
     progress: bool = True
 
@@ -96,6 +98,9 @@ class BlendResult:
     interrupted: bool = False
     timings: dict = field(default_factory=dict)
     rejected: list[str] = field(default_factory=list)   # why the blended mesh was not used (see fuse_geometry)
+    refrozen: int = 0                                    # Boolean vertices frozen again by bind_valid_band
+    frame: "UnitFrame | None" = None                     # grid and targets live in this frame (fuse_geometry)
+    validated: bool = False                              # fuse_geometry checked the output (new_defects)
     attempts: list[dict] = field(default_factory=list)  # each try of fuse_geometry: settings changed, defects
 
     def __repr__(self) -> str:
@@ -225,21 +230,157 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
     the band meets the frozen surface, so the bound mesh meets it without a step.
     """
     nodes = np.array(grid.node_positions().numpy(), np.float64).T
-    d_free = cKDTree(free_points).query(nodes)[0]
-    d_frozen = cKDTree(frozen_points).query(nodes)[0] if len(frozen_points) else np.full(len(nodes), np.inf)
-    return np.clip((d_frozen - d_free) / ramp, 0.0, 1.0)
+    # Only nodes near the band can move its level set; the rest stay at 0, which also keeps
+    # both distance queries short.
+    reach = ramp + 3.0 * float(grid.voxel_size.max())
+    d_free = cKDTree(free_points).query(nodes, distance_upper_bound=reach)[0]
+    weight = np.zeros(len(nodes))
+    near = np.isfinite(d_free)
+    if len(frozen_points) and near.any():
+        lo, hi = nodes[near].min(axis=0) - reach - ramp, nodes[near].max(axis=0) + reach + ramp
+        frozen_points = frozen_points[np.all((frozen_points > lo) & (frozen_points < hi), axis=1)]
+    if len(frozen_points):
+        d_frozen = cKDTree(frozen_points).query(nodes[near], distance_upper_bound=reach + ramp)[0]
+    else:
+        d_frozen = np.full(int(near.sum()), np.inf)
+    weight[near] = np.clip((d_frozen - d_free[near]) / ramp, 0.0, 1.0)
+    return weight
 
 
 # --------------------------------------------------------------- the binding
 
+#: Where the reference lies within this (x the Boolean's diagonal) of the Boolean's surface it
+#: keeps that shape, and the band is put back on the Boolean's surface there (see settle).
+COINCIDENT = 0.002
+
+
 def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, grid: SDFGrid,
-              target_edge: float, iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Remesh the free band toward ``target_edge`` with its vertices projected onto the SDF's zero set."""
+              target_edge: float, iterations: int, reference: tuple | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Remesh the free band toward ``target_edge`` with its vertices projected onto the SDF's zero set;
+    with ``reference = (M_e vertices, faces, seam)``, then :func:`settle` it where the reference keeps
+    the Boolean's shape."""
     sdf, grad = numpy_field(grid)
     result = remesh_band(vertices, faces, free, target_edge, iterations=iterations,
                          project=lambda p: project_to_sdf(p, sdf, grad, steps=4))
-    v = untangle(result.vertices, result.faces, result.free_mask, sdf, grad)
+    v = result.vertices
+    if reference is not None:
+        v = settle(v, result.faces, result.free_mask, (vertices, faces), reference[:2], reference[2])
+    v = untangle(v, result.faces, result.free_mask, sdf, grad)
     return v, result.faces, result.free_mask
+
+
+def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: tuple[np.ndarray, np.ndarray],
+           reference: tuple[np.ndarray, np.ndarray], seam: tuple[np.ndarray, float, float],
+           tolerance: float = COINCIDENT, smoothing: int = 8) -> np.ndarray:
+    """Free vertices moved onto the Boolean's surface where the reference coincides with it.
+
+    For each free vertex, the reference's closest point is measured against the Boolean's
+    surface: within half of ``tolerance`` (x the diagonal) the reference keeps that shape (a
+    smooth union acts only near the seam), so the vertex takes its closest point on the
+    Boolean's surface; beyond twice the tolerance it stays on the SDF's level set. Near the
+    seam ``seam = (V_in points, r0, r1)`` nothing is settled (closer than r0: the Boolean's
+    crease is there, and closest points on a crease jump between its sides), fully from r1
+    on. In between, and over ``smoothing`` rounds of averaging along the mesh, the two
+    positions are blended, so the hand-over spans several edges and leaves no crease. The
+    grid's level set is only a trilinear approximation of M_o: where nothing changes the
+    result then keeps M_o's surface.
+    """
+    v = vertices.copy()
+    idx = np.flatnonzero(free)
+    if len(idx) == 0:
+        return v
+    vb, fb = boolean
+    diag = float(np.linalg.norm(vb.max(0) - vb.min(0)))
+    _, _, on_reference = igl.point_mesh_squared_distance(v[idx], *reference)
+    gap = np.sqrt(igl.point_mesh_squared_distance(np.asarray(on_reference), vb, fb)[0]) / (tolerance * diag)
+    t = np.clip((gap - 0.5) / 1.5, 0.0, 1.0)
+    w = np.zeros(len(v))                    # frozen vertices are the Boolean's own: weight 0
+    w[idx] = t * t * (3.0 - 2.0 * t)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    count = np.maximum(np.bincount(edges[:, 0], minlength=len(v)), 1)
+    for _ in range(smoothing):
+        avg = np.bincount(edges[:, 0], weights=w[edges[:, 1]], minlength=len(v)) / count
+        w[idx] = 0.5 * (w[idx] + avg[idx])
+    points, r0, r1 = seam                   # after the smoothing, so it cannot leak toward the seam
+    near_seam = np.clip((r1 - cKDTree(points).query(v[idx])[0]) / (r1 - r0), 0.0, 1.0)
+    w[idx] = np.maximum(w[idx], near_seam * near_seam * (3.0 - 2.0 * near_seam))
+    _, _, on_boolean = igl.point_mesh_squared_distance(v[idx], vb, fb)
+    v[idx] = (1.0 - w[idx, None]) * np.asarray(on_boolean) + w[idx, None] * v[idx]
+    return v
+
+
+def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, grid: SDFGrid,
+                    target_edge: float, iterations: int, rounds: int = 4,
+                    reference: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """:func:`bind_band`, then where the bound band is still folded or crosses itself (a part
+    thinner than the grid resolves, a crease the level set rounds off), the Boolean's vertices
+    around it are frozen and the band is bound again, in a neighbourhood that grows each round.
+
+    Returns ``(vertices, faces, free mask, vertices frozen here)``. Frozen surface is the
+    Boolean's, which is valid, so the band gives up fidelity locally instead of validity.
+    """
+    v, f, band = bind_band(vertices, faces, free, grid, target_edge, iterations, reference)
+    initial, free = free, free.copy()
+    radius, frozen = 3.0 * target_edge, 0
+    for _ in range(rounds):
+        bad = broken_faces(v, f, band)
+        if not bad.any():
+            break
+        candidates = np.flatnonzero(free)
+        centres = v[f[bad]].mean(axis=1)
+        near = cKDTree(centres).query(vertices[candidates])[0] < radius
+        # and always the Boolean's free vertices nearest each broken face, so every round freezes some
+        nearest = cKDTree(vertices[candidates]).query(centres, k=min(8, len(candidates)))[1]
+        near[np.asarray(nearest).ravel()] = True
+        idx = candidates[near]
+        free[idx] = False
+        frozen += len(idx)
+        if not free.any():    # nothing could be re-made validly: the Boolean's mesh, its band as the band
+            return vertices.copy(), faces.copy(), initial.copy(), frozen
+        v, f, band = bind_band(vertices, faces, free, grid, target_edge, iterations, reference)
+        radius *= 1.5
+    return v, f, band, frozen
+
+
+#: Two adjacent faces of the band bent by more than this (degrees) are a fold, not a crease.
+FOLD_DEGREES = 150.0
+
+
+def broken_faces(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces touching the band that cross another face, or fold back onto a neighbour
+    (:data:`FOLD_DEGREES`): what would make the output invalid, judged on the mesh alone."""
+    from .metrics import dihedral_angles
+
+    in_band = free[faces].any(axis=1)
+    bad = _crossing(vertices, faces, in_band)
+    angles = dihedral_angles(vertices, faces)
+    folded = angles.edges[angles.degrees > FOLD_DEGREES]
+    if len(folded):
+        hit = np.isin(faces, np.unique(folded)).sum(axis=1) >= 2
+        bad |= hit & in_band
+    return bad
+
+
+def tangled_faces(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, grad) -> np.ndarray:
+    """(F,) bool: faces touching the band (``free`` vertices) that are folded against the SDF's
+    gradient, or cross another face of the band or of the frozen surface around it."""
+    in_band = free[faces].any(axis=1)
+    f = faces[in_band]
+    bad = np.zeros(len(faces), bool)
+    folded = folded_faces(vertices, f, grad)
+    if folded.any():
+        bad[np.flatnonzero(in_band)[folded]] = True
+        return bad
+    return _crossing(vertices, faces, in_band)
+
+
+def _crossing(vertices: np.ndarray, faces: np.ndarray, in_band: np.ndarray) -> np.ndarray:
+    """(F,) bool: band faces that intersect another face (of the band or of the frozen surface)."""
+    hit = self_intersecting_face_pairs(vertices, faces, among=in_band).ravel()
+    bad = np.zeros(len(faces), bool)
+    bad[hit[in_band[hit]]] = True
+    return bad
 
 
 def folded_faces(vertices: np.ndarray, faces: np.ndarray, grad, min_cos: float = 0.3) -> np.ndarray:
@@ -261,53 +402,39 @@ def untangle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, sdf, gra
     that does not settle (a rounded sharp rim of the SDF can keep folding the mesh
     back), the faces around what is left are smoothed without re-projection, over
     a neighbourhood that grows until the surface is clean: a slightly smoothed
-    patch is better than a folded one.
+    patch is better than a folded one (what is still tangled after that,
+    :func:`bind_valid_band` freezes).
     """
     v = vertices.copy()
     in_band = free[faces].any(axis=1)
     f = faces[in_band]
     edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     count = np.bincount(edges[:, 0], minlength=len(v)).astype(np.float64)
-    # frozen faces near the band can be crossed too: test the band against its surroundings
-    lo, hi = v[free].min(axis=0), v[free].max(axis=0)
-    pad = 0.1 * float(np.max(hi - lo))
-    centre = v[faces].mean(axis=1)
-    near = ~in_band & np.all((centre > lo - pad) & (centre < hi + pad), axis=1)
-    checked = np.concatenate([f, faces[near]])
-
-    def bad_faces() -> np.ndarray:
-        bad = folded_faces(v, f, grad)
-        if bad.any():   # folds first: the (slower) intersection test only once they are gone
-            return bad
-        pairs = self_intersecting_face_pairs(v, checked)
-        hit = pairs[(pairs < len(f)).any(axis=1)].ravel()
-        bad[hit[hit < len(f)]] = True
-        return bad
 
     def centroids(moving: np.ndarray) -> np.ndarray:
         total = np.zeros_like(v)
         np.add.at(total, edges[:, 0], v[edges[:, 1]])
         return total[moving] / count[moving, None]
 
-    bad = bad_faces()
+    bad = tangled_faces(v, faces, free, grad)
     for _ in range(rounds):
-        moving = np.unique(f[bad].ravel())
+        moving = np.unique(faces[bad].ravel())
         moving = moving[free[moving]]
         if len(moving) == 0:
             return v
         v[moving] = project_to_sdf(centroids(moving), sdf, grad, steps=4)
-        bad = bad_faces()
+        bad = tangled_faces(v, faces, free, grad)
     for ring in range(1, 6):
         if not bad.any():
             break
         region = np.zeros(len(v), bool)
-        region[f[bad].ravel()] = True
+        region[faces[bad].ravel()] = True
         for _ in range(ring):
             region[f[region[f].any(axis=1)].ravel()] = True
         moving = np.flatnonzero(region & free)
         for _ in range(10):
             v[moving] = centroids(moving)
-        bad = bad_faces()
+        bad = tangled_faces(v, faces, free, grad)
     return v
 
 
@@ -367,8 +494,9 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     depth_tol = max(0.5 * regions.eps0, 4 * voxel)
 
     timings = {"setup": time.perf_counter() - start}
-    best = (math.inf, *bind_band(vt, ft, free, grid, target_edge, cfg.remesh_iterations))
-    timings["bind"] = time.perf_counter() - start - timings["setup"]
+    # The grid at the lowest recent loss is kept (checked every bind_every steps); the mesh is
+    # bound to it once, at the end.
+    best_loss, best_values = math.inf, grid.to_numpy()
     loop_start = time.perf_counter()
     losses: list[float] = []
     bar = _progress(cfg)
@@ -398,20 +526,25 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
                 bar.update(1)
                 bar.set_postfix(loss=f"{value:.4f}")
             if (it + 1) % cfg.bind_every == 0 or it + 1 == cfg.iterations:
-                grid.values = mi.TensorXf(dr.detach(params["grid"].array), grid.shape)
                 recent = float(np.mean(losses[-len(views):]))
-                if recent <= best[0]:
-                    best = (recent, *bind_band(vt, ft, free, grid, target_edge, cfg.remesh_iterations))
+                if recent <= best_loss:
+                    best_loss, best_values = recent, np.array(params["grid"].array, np.float32).reshape(grid.shape)
     except KeyboardInterrupt:
         interrupted = True
     finally:
         if bar is not None:
             bar.close()
-    grid.values = mi.TensorXf(dr.detach(params["grid"].array), grid.shape)
     timings["loop"] = time.perf_counter() - loop_start
-    _, v_out, f_out, band = best
-    return BlendResult(v_out, f_out, band, regions, grid, targets, free, losses, len(losses),
-                       time.perf_counter() - start, interrupted, timings)
+    grid.values = mi.TensorXf(best_values)
+    bind_start = time.perf_counter()
+    seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
+    v_out, f_out, band, frozen = bind_valid_band(vt, ft, free, grid, target_edge, cfg.remesh_iterations,
+                                                 reference=(ve, fe, seam) if cfg.settle else None)
+    timings["bind"] = time.perf_counter() - bind_start
+    result = BlendResult(v_out, f_out, band, regions, grid, targets, free, losses, len(losses),
+                         time.perf_counter() - start, interrupted, timings)
+    result.refrozen = frozen
+    return result
 
 
 def _sdf_channels(image: mi.TensorXf) -> tuple[mi.TensorXf, mi.TensorXf, mi.TensorXf]:
@@ -433,10 +566,21 @@ def _mean_normal(vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> n
 
 
 def _progress(cfg: BlendConfig):
+    """A progress bar on a terminal; in a log (no TTY), one line saying what runs."""
+    import sys
+
     if not cfg.progress or cfg.iterations == 0:
+        return None
+    if not sys.stderr.isatty():
+        print(f"geometry blend: {cfg.iterations} iterations (Ctrl-C stops and keeps the best so far)",
+              file=sys.stderr, flush=True)
         return None
     from tqdm.auto import tqdm
     return tqdm(total=cfg.iterations, desc="geometry blend", unit="it")
+
+
+#: M_r is refined to M_o's edge length within this many eps0 of M_o
+REFINE_MARGIN = 3.0
 
 
 def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tuple[np.ndarray, np.ndarray],
@@ -447,34 +591,124 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     ``region`` is M_r, or ``(cut, new)`` for ``operation='replace'``; ``check_region=False``
     skips its self-intersection check (see :func:`~cm_mitsuba.boolean.boolean_merge`).
 
-    Fails closed: a blended mesh with new defects (:func:`~cm_mitsuba.boolean.new_defects`)
+    Fails closed: a blended mesh with new defects (:func:`~cm_mitsuba.boolean.new_defects`),
+    or whose seam is worse than the plain Boolean's (:func:`seam_figures`, :func:`worse_than`),
     is made again with safer settings (:func:`retry_settings`); if every try fails, the
     Boolean's mesh takes its place and ``BlendResult.rejected`` says why (callers write the
     outputs and then report the failure); ``BlendResult.attempts`` lists the tries. If the
     Boolean itself is invalid, raises :class:`~cm_mitsuba.errors.InvalidResult`.
     """
     # before measuring it: empty or NaN meshes get a clear error (defects are judged by the Boolean)
+    start = time.perf_counter()
     v_o, f_o = checked_arrays(*original, "original", MeshDefectError)
     edge = float(np.median(edge_lengths(v_o, f_o)))
     parts = region if operation == "replace" else (region,)
-    refined = tuple(refine_mesh(*part, max_edge=edge) for part in parts)
+    # M_o's resolution is needed where the band will be and a margin around it (coarse faces
+    # right next to the band leave the remesher slivers that cross), not on the whole part
+    diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0)))
+    reach = REFINE_MARGIN * ((config or BlendConfig()).eps0 or EPS0_FRACTION * diag)
+    near = lambda p: np.sqrt(igl.point_mesh_squared_distance(p, v_o, f_o)[0]) < reach  # noqa: E731
+    refined = tuple(refine_mesh(*part, max_edge=edge, where=near) for part in parts)
     boolean = boolean_merge((v_o, f_o), refined if operation == "replace" else refined[0], operation,
                             check_region_self_intersections=check_region)
-    boolean_defects = new_defects(boolean.vertices, boolean.faces, v_o, f_o)
+    # With the region checked for self-intersections, the Boolean of two clean solids has none
+    # (manifold3d guarantees it); the other checks are cheap.
+    boolean_defects = new_defects(boolean.vertices, boolean.faces, v_o, f_o,
+                                  check_self_intersections=not check_region)
     if boolean_defects:
         raise InvalidResult("the Boolean of the original and the edited region is not a valid solid ("
                             + "; ".join(boolean_defects) + "); check the edited region (regions.ply) for "
                             "self-intersections or thin slivers")
-    diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
+    boolean_seconds = time.perf_counter() - start
+    # The blend runs in a unit frame (centred, unit diagonal), so nothing in it depends on the
+    # mesh's scale or position; results come back with the Boolean's exact coordinates.
+    frame = UnitFrame.of(boolean.vertices)
+    unit_boolean = replace(boolean, vertices=frame.to_unit(boolean.vertices))
+    unit_reference = (frame.to_unit(np.asarray(reference[0], np.float64)), reference[1])
+    base = frame.config_to_unit(config or BlendConfig())
     attempts = []
-    for changes in retry_settings(config or BlendConfig(), diag):
-        blend = blend_geometry(boolean, *reference, replace(config or BlendConfig(), **changes))
+    checks = 0.0
+    plain = None
+    for changes in retry_settings(base, 1.0):
+        blend = frame.from_unit(blend_geometry(unit_boolean, *unit_reference, replace(base, **changes)), boolean)
+        t0 = time.perf_counter()
         defects = new_defects(blend.vertices, blend.faces, v_o, f_o)
-        attempts.append({"settings": changes, "defects": defects})
+        if not defects:
+            if plain is None:
+                plain = seam_figures(boolean.vertices, boolean.faces, boolean, blend.regions.eps1, reference, (v_o, f_o))
+            defects = worse_than(seam_figures(blend.vertices, blend.faces, boolean, blend.regions.eps1, reference,
+                                              (v_o, f_o)), plain)
+        checks += time.perf_counter() - t0
+        attempts.append({"settings": frame.settings_from_unit(changes), "defects": defects})
         if not defects or blend.interrupted:
             break
     blend.attempts = attempts
-    return boolean, (blend.rejected_for(boolean, defects) if defects else blend)
+    blend.timings.update(boolean=boolean_seconds, checks=checks)
+    blend = blend.rejected_for(boolean, defects) if defects else blend
+    blend.validated = True
+    return boolean, blend
+
+
+def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference, original) -> dict:
+    """The seam figures the guard compares: the largest dihedral angle within 2% of V_in, and the
+    band's (within eps1 of V_in) deviation from the reference (:func:`~cm_mitsuba.metrics.band_figures`)."""
+    from .metrics import band_faces, band_figures, dihedral_angles
+
+    diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
+    angles = dihedral_angles(vertices, faces)
+    near = cKDTree(boolean.seam_points).query(vertices[angles.edges].mean(axis=1))[0] < 0.02 * diag
+    ref = (np.asarray(reference[0], np.float64), np.asarray(reference[1], np.int64))
+    figures = band_figures(vertices, faces, band_faces(vertices, faces, boolean.seam_points, eps1),
+                           (*ref, vertex_normals(*ref)), (*original, vertex_normals(*original)), samples=6000)
+    return {"dihedral_seam_max": float(angles.degrees[near].max()) if near.any() else 0.0,
+            "band_normal_p95": figures["normal_p95"], "band_normal_mean": figures["normal_mean"],
+            "band_chamfer": figures["chamfer"]}
+
+
+def worse_than(fused: dict, plain: dict, slack: float = 1.02) -> list[str]:
+    """Why the blended seam is worse than the plain Boolean's (a figure larger by more than 2%)."""
+    return [f"worse than the plain Boolean on {k} ({fused[k]:.3g} against {plain[k]:.3g})"
+            for k in fused if np.isfinite(fused[k]) and np.isfinite(plain[k]) and fused[k] > slack * plain[k] + 1e-12]
+
+
+@dataclass(frozen=True)
+class UnitFrame:
+    """A similarity to a frame where a mesh's bounding box is centred with a unit diagonal."""
+
+    centre: np.ndarray
+    scale: float
+
+    @classmethod
+    def of(cls, vertices: np.ndarray) -> "UnitFrame":
+        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+        return cls(0.5 * (lo + hi), float(np.linalg.norm(hi - lo)) or 1.0)
+
+    def to_unit(self, v: np.ndarray) -> np.ndarray:
+        return (np.asarray(v, np.float64) - self.centre) / self.scale
+
+    _LENGTHS = ("eps0", "eps1", "target_edge")
+
+    def config_to_unit(self, config: BlendConfig) -> BlendConfig:
+        return replace(config, **{k: getattr(config, k) / self.scale for k in self._LENGTHS
+                                  if getattr(config, k) is not None})
+
+    def settings_from_unit(self, changes: dict) -> dict:
+        return {k: (v * self.scale if k in self._LENGTHS else v) for k, v in changes.items()}
+
+    def from_unit(self, blend: BlendResult, boolean: BooleanResult) -> BlendResult:
+        """The blend in the Boolean's frame: vertices it kept are the Boolean's, bit for bit."""
+        from .mesh import position_ids
+
+        ids_out, ids_in = position_ids(blend.vertices, self.to_unit(boolean.vertices))
+        first = dict(zip(ids_in[::-1].tolist(), range(len(ids_in) - 1, -1, -1)))
+        source = np.array([first.get(i, -1) for i in ids_out.tolist()], np.int64)
+        v = blend.vertices * self.scale + self.centre
+        kept = source >= 0
+        v[kept] = boolean.vertices[source[kept]]
+        r = blend.regions
+        regions = replace(r, t_distance=r.t_distance * self.scale, e_distance=r.e_distance * self.scale,
+                          eps0=r.eps0 * self.scale, eps1=r.eps1 * self.scale)
+        return replace(blend, vertices=v, regions=regions, frame=self)
 
 
 def retry_settings(config: BlendConfig, diagonal: float) -> list[dict]:

@@ -7,7 +7,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from .boolean import BooleanResult
+from .boolean import BooleanResult, self_intersecting_face_pairs
 from .geometry_blend import BlendResult
 from .io import write_image, write_json, write_mesh, write_npy
 from .metrics import seam_metrics
@@ -33,7 +33,10 @@ def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple
     ref = submesh(*reference, blend.regions.e_in_faces)
     v_o = None if original is None else original[0]
     diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
-    common = dict(seam_points=boolean.seam_points, seam_radius=0.02 * diag, seed=seed)
+    # self-intersections are searched where the mesh differs from the original only (the rest is
+    # the original's own, and a full search of a large mesh costs more than the blend)
+    common = dict(seam_points=boolean.seam_points, seam_radius=0.02 * diag, seed=seed,
+                  check_self_intersections=original is None)
     fused = seam_metrics(blend.vertices, blend.faces, blend.band_mask, ref.vertices, ref.faces,
                          boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
     plain = seam_metrics(boolean.vertices, boolean.faces, blend.boolean_free, ref.vertices, ref.faces,
@@ -44,8 +47,12 @@ def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple
             report = fused if name == "fused" else plain
             report["original_faces"] = len(original[1])
             report["original_faces_verbatim"] = int(np.unique(match[match >= 0]).size)
+            # fuse_geometry already checked both meshes: no new self-intersections, or it would have failed
+            report["self_intersecting_pairs"] = 0 if blend.validated else \
+                int(len(self_intersecting_face_pairs(v, f, among=match < 0)))
     return {"fused": fused, "boolean": plain, "output": "boolean" if blend.rejected else "blend",
-            "rejected": blend.rejected, "attempts": blend.attempts, "notes": list(boolean.notes),
+            "rejected": blend.rejected, "attempts": blend.attempts, "refrozen": blend.refrozen,
+            "notes": list(boolean.notes),
             "iterations": blend.iterations_run,
             "seconds": blend.seconds, "interrupted": blend.interrupted, "timings": blend.timings,
             "eps0": blend.regions.eps0, "eps1": blend.regions.eps1}
@@ -102,7 +109,9 @@ def write_loss_curve(path: Path, losses: list[float]) -> Path:
 def rejection_message(report: dict) -> str:
     """The one line a caller raises when the blended mesh was rejected (see ``fuse_geometry``)."""
     tries = len(report.get("attempts") or [None])
-    return (f"geometry blending produced an invalid mesh ({'; '.join(report['rejected'])}"
+    worse = all(r.startswith("worse than") for r in report["rejected"])
+    what = "a seam worse than the plain Boolean's" if worse else "an invalid mesh"
+    return (f"geometry blending produced {what} ({'; '.join(report['rejected'])}"
             f"{f', in all {tries} tries' if tries > 1 else ''}); the plain Boolean result was written as "
             "fused.* instead. Try more iterations or a finer grid (fusion.geometry.grid_resolution), or move "
             "the edit away from thin parts")

@@ -39,6 +39,8 @@ def existing_file(path: str | os.PathLike, what: str, kind: str, suffixes: tuple
 def atomic_path(path: str | os.PathLike):
     """Yield a temporary path next to ``path``; move it into place only on success."""
     path = Path(path)
+    if _PROTECTED and _identity(path) in _PROTECTED:
+        raise InputError(f"refusing to overwrite the input {path}; choose another output folder")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
@@ -160,7 +162,7 @@ def load_mesh(path: str | os.PathLike):
 
     path = existing_file(path, "mesh file", "mesh", MESH_SUFFIXES)
     if path.suffix.lower() == ".obj":
-        _check_obj_textures(path)
+        obj_companions(path)
     try:
         loaded = trimesh.load(str(path), process=False, maintain_order=True)
     except Exception as exc:  # trimesh raises many types for unreadable files
@@ -299,6 +301,12 @@ def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
             if rgb is not None:
                 mesh.visual.vertex_colors = rgb
             tmp.write_bytes(mesh.export(file_type=suffix.lstrip(".")))
+            if suffix == ".glb":
+                from .gltf import glb_problems
+
+                problems = glb_problems(tmp)
+                if problems:
+                    raise InputError(f"the GLB written for {path.name} is malformed: {'; '.join(problems[:3])}")
     return path
 
 
@@ -318,15 +326,18 @@ def _ply_bytes(v: np.ndarray, f: np.ndarray, rgb: np.ndarray | None) -> bytes:
     tris["n"], tris["i"] = 3, f
     return header.encode() + verts.tobytes() + tris.tobytes()
 
-def _check_obj_textures(path: Path) -> None:
-    """Every texture an OBJ's MTL files name must exist (trimesh would drop it silently)."""
+def obj_companions(path: Path) -> list[Path]:
+    """The material libraries and textures an OBJ names; each must exist (trimesh would drop a
+    missing one silently), else InputError naming it."""
     with open(path, "r", errors="replace") as fh:
         libraries = [line.split(None, 1)[1].strip() for line in fh if line.startswith("mtllib ")]
+    found = []
     for name in libraries:
         mtl = path.parent / name
         if not mtl.is_file():
             raise InputError(f"{path.name} names material library {name!r}, which is not at {mtl}; "
                              "put the .mtl next to the .obj or remove the mtllib line")
+        found.append(mtl)
         for line in mtl.read_text(errors="replace").splitlines():
             parts = line.split()
             if parts and parts[0].startswith("map_") and len(parts) > 1:
@@ -334,3 +345,75 @@ def _check_obj_textures(path: Path) -> None:
                 if not texture.is_file():
                     raise InputError(f"texture {parts[-1]!r} named by {mtl.name} ({parts[0]}) is missing at "
                                      f"{texture}; put the image there or fix the path in the .mtl")
+                found.append(texture)
+    return found
+
+
+def mesh_inputs(path: str | os.PathLike) -> list[Path]:
+    """The files reading a mesh reads: the mesh and, for an OBJ, its MTLs and textures."""
+    path = Path(path)
+    return [path] + (obj_companions(path) if path.suffix.lower() == ".obj" and path.is_file() else [])
+
+
+# ----------------------------------------------------------------------------
+#  Outputs never touch inputs
+# ----------------------------------------------------------------------------
+
+_PROTECTED: set[tuple[int, int]] = set()
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+@contextlib.contextmanager
+def protected(paths):
+    """While active, no writer of this module replaces any of ``paths`` (same file: real path or
+    hard link); one that would raises InputError instead."""
+    added = {i for i in (_identity(Path(p)) for p in paths) if i is not None} - _PROTECTED
+    _PROTECTED.update(added)
+    try:
+        yield
+    finally:
+        _PROTECTED.difference_update(added)
+
+
+def check_output_folder(out: str | os.PathLike, inputs, patterns: tuple[str, ...]) -> Path:
+    """The output folder, created and tested for writing before anything runs, and checked not to
+    hold an input under a name the run would write (``patterns``, relative to it, fnmatch-style).
+
+    Raises InputError naming the folder or the input and what to do instead.
+    """
+    import fnmatch
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"the output folder {out} is a file; choose a folder with --out")
+    root = out.resolve()
+    for p in inputs:
+        real = Path(p).resolve()
+        if root in real.parents:
+            rel = real.relative_to(root).as_posix()
+            if any(fnmatch.fnmatch(rel, pat) for pat in patterns):
+                raise InputError(f"the output folder {out} holds the input {p}, which this run would overwrite; "
+                                 "choose another --out")
+    ids = {i for i in (_identity(Path(p)) for p in inputs) if i is not None}
+    if out.is_dir() and ids:
+        for existing in out.rglob("*"):
+            if existing.is_file() and _identity(existing) in ids and any(
+                    fnmatch.fnmatch(existing.relative_to(out).as_posix(), pat) for pat in patterns):
+                raise InputError(f"{existing} in the output folder is the input {existing.name} under another name "
+                                 "(a hard link); this run would overwrite it: choose another --out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".cm-mitsuba-write-test.", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"cannot write to the output folder {out} ({exc.strerror or exc}); choose another --out "
+                         "or fix its permissions") from None
+    return out

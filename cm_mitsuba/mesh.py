@@ -46,14 +46,31 @@ def to_mitsuba(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh",
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V,3) of a triangle mesh."""
+    """Area-weighted unit vertex normals (V,3) of a triangle mesh.
+
+    Every row is unit length (glTF requires it): where the area-weighted sum cancels (a
+    vertex on a fin or spike), the sum of unit face normals is used, and where that cancels
+    too, or a vertex has no face, +z.
+    """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     n = np.zeros_like(v)
     for k in range(3):
         np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    length = np.linalg.norm(n, axis=1)
+    scale = max(float(np.abs(fn).max()) if len(fn) else 0.0, 1e-300)
+    weak = length <= 1e-9 * scale
+    if weak.any():
+        unit = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        summed = np.zeros_like(v)
+        for k in range(3):
+            np.add.at(summed, f[:, k], unit)
+        n[weak] = summed[weak]
+        length = np.linalg.norm(n, axis=1)
+        weak = length <= 1e-9
+        n[weak], length[weak] = (0.0, 0.0, 1.0), 1.0
+    return n / length[:, None]
 
 
 def checked_arrays(vertices, faces, name: str, error: type[Exception] = ValueError) -> tuple[np.ndarray, np.ndarray]:

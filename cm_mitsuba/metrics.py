@@ -112,6 +112,68 @@ def chamfer_distance(vertices_a, faces_a, vertices_b, faces_b, samples: int = 10
 
 
 # ----------------------------------------------------------------------------
+#  The band against the reference (tessellation-independent)
+# ----------------------------------------------------------------------------
+
+#: M_e within this (x diagonal) of M_o counts as the same surface
+COINCIDENT = 0.002
+
+
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Degrees between rows of two arrays of vectors (not necessarily unit)."""
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-300)
+    b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-300)
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
+
+
+def closest_points(points: np.ndarray, v: np.ndarray, f: np.ndarray):
+    """(distance, face, barycentric, closest point) on a mesh, per point (libigl's AABB tree)."""
+    from .texture_regions import _barycentric
+
+    d2, face, closest = igl.point_mesh_squared_distance(np.ascontiguousarray(points, np.float64), v, f)
+    face, closest = np.asarray(face, np.int64), np.asarray(closest)
+    return np.sqrt(np.maximum(d2, 0)), face, _barycentric(closest, v[f[face]]), closest
+
+
+def band_faces(v: np.ndarray, f: np.ndarray, seam: np.ndarray, radius: float) -> np.ndarray:
+    """(F,) bool: faces whose centroid lies within ``radius`` of a seam point."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(seam).query(v[f].mean(axis=1))[0] < radius
+
+
+def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: int = 0) -> dict:
+    """The band (faces ``band``) against the reference, on area-uniform samples:
+
+    ``normal_p95`` / ``normal_mean``: degrees between the band's face normal and the
+    reference's interpolated vertex normal at the closest point; ``chamfer``: mean distance to
+    the reference's surface (x the original's diagonal); ``coincident_mean``: where the
+    reference's closest point lies on the original (``COINCIDENT``), degrees between the
+    band's normal and the original's there. ``reference`` and ``original`` are
+    ``(vertices, faces, vertex normals)``.
+    """
+    from .mesh import face_normals, sample_surface
+
+    nan = float("nan")
+    if not band.any():
+        return {"normal_p95": nan, "normal_mean": nan, "chamfer": nan, "coincident_mean": nan}
+    ref_v, ref_f, ref_n = reference
+    o_v, o_f, o_n = original
+    diag = _diagonal(o_v)
+    fb = f[band]
+    s = sample_surface(v, fb, samples, seed)
+    n = face_normals(v, fb)[s.faces]
+    dist, face, bary, on_ref = closest_points(s.points, ref_v, ref_f)
+    dev = _angles(n, np.einsum("nk,nkd->nd", bary, ref_n[ref_f[face]]))
+    d_eo, face_o, bary_o, _ = closest_points(on_ref, o_v, o_f)
+    same = d_eo < COINCIDENT * diag
+    coincident = _angles(n[same], np.einsum("nk,nkd->nd", bary_o[same], o_n[o_f[face_o[same]]])).mean() \
+        if same.sum() >= 20 else nan
+    return {"normal_p95": float(np.percentile(dev, 95)), "normal_mean": float(dev.mean()),
+            "chamfer": float(dist.mean() / diag), "coincident_mean": float(coincident)}
+
+
+# ----------------------------------------------------------------------------
 #  The step where the band meets the frozen surface
 # ----------------------------------------------------------------------------
 

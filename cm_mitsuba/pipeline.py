@@ -13,15 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from . import cameras, objects
-from .align import align_similarity
+from .align import align_similarity, check_overlap
 from .backends import make_editor, make_lifter, reference_view
 from .boolean import clean_mesh, orient_outward
 from .errors import InvalidResult
 from .extract import extract_region
 from .geometry_blend import BlendConfig, fuse_geometry
 from .geometry_outputs import rejection_message, save_geometry_outputs
-from .io import load_object, write_image, write_json, write_mesh
+from .io import load_object, protected, read_image, write_image, write_json, write_mesh
 from .render import camera_from_scene, mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
+from .texture_seam import delta_e_map
 from .spec import EditSpec
 from .texture import HarmonizationConfig
 from .texture_fuse import fuse_texture
@@ -47,7 +48,11 @@ class EditResult:
 
 
 def load_original(spec: EditSpec) -> objects.TexturedMesh:
-    """M_o from the spec's mesh path or ``builtin:NAME``."""
+    """M_o from the spec's mesh path or ``builtin:NAME``, or the spec's object in its scene."""
+    if spec.object:
+        from .scene import scene_object
+
+        return scene_object(spec.scene, spec.object, spec.scene_params).mesh
     return load_object(spec.mesh)
 
 
@@ -65,7 +70,7 @@ def resolve_camera(spec: EditSpec, original: objects.TexturedMesh, editor=None) 
     around the spot, seen along its normal.
     """
     if spec.scene:
-        return replace(spec, camera=camera_from_scene(spec.scene))
+        return replace(spec, camera=camera_from_scene(spec.scene, spec.scene_params))
     cam = spec.camera
     if cam.origin is not None:
         return spec
@@ -98,13 +103,87 @@ def _sees(view: cameras.View, point: np.ndarray, mesh: objects.TexturedMesh) -> 
     return bool(ok[0]) and float(np.linalg.norm(hit[0] - point)) < 0.02 * diag
 
 
+#: What run_edit may write in its output folder (fnmatch patterns): inputs there are refused.
+OUTPUTS = ("report.json", "reference.png", "mask.png", "edited.png", "scene_edited.xml", "scene_edited/*",
+           "generated.ply", "aligned.ply", "region_*.ply",
+           "geometry/*", "texture/*", "fused.glb", "fused_*", "before_*.png", "after_*.png", "normals_*.png",
+           "seam_heatmap_*.png", "texture_heatmap_*.png", "summary.png", "case.json", "fidelity_row.png", "worker.log")
+FUSION_KEYS = ("geometry", "texture", "colors")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What :func:`check_spec` made of a spec: every stage's settings, checked, and its backends."""
+
+    geometry: BlendConfig
+    texture: HarmonizationConfig
+    editor: object
+    lifter: object
+    inputs: tuple[Path, ...]
+
+    def __repr__(self) -> str:
+        return f"Plan(editor={type(self.editor).__name__}, lifter={type(self.lifter).__name__}, inputs={len(self.inputs)})"
+
+
+def check_spec(spec: EditSpec, out: str | Path | None = None, fast: bool = False, progress: bool = False) -> Plan:
+    """Everything about ``spec`` that can be checked before a stage runs, checked: the mesh and
+    scene files, the backends and their options, every fusion setting (names, types, ranges)
+    and, with ``out``, that the output folder can be written and holds no input it would
+    overwrite. Raises :class:`~cm_mitsuba.spec.SpecError` / InputError with one line naming
+    the problem and the fix; costs no rendering, and no paid API call is made before it."""
+    from .backends.procedural import PARAMETERS, edit_parameters
+    from .io import check_output_folder, existing_file, mesh_inputs, MESH_SUFFIXES
+    from .spec import SpecError, typed_config
+
+    inputs: list[Path] = []
+    if spec.scene:
+        inputs.append(existing_file(spec.scene, "scene file", "scene", (".xml",)))
+    if spec.object:
+        from .scene import scene_files, scene_object
+
+        # an unknown id, or a shape the edit cannot start from, is named here
+        scene_object(spec.scene, spec.object, spec.scene_params)
+        inputs += scene_files(spec.scene)
+    elif not spec.mesh.startswith("builtin:"):
+        inputs += mesh_inputs(existing_file(spec.mesh, "mesh file", "mesh", MESH_SUFFIXES))
+    else:
+        load_object(spec.mesh)      # an unknown built-in name is named here
+    editor, lifter = make_editor(spec.editor), make_lifter(spec.lifter)
+    for backend in (spec.editor, spec.lifter):
+        for key in ("image", "mesh"):
+            if isinstance(backend.options.get(key), str):
+                inputs.append(Path(backend.options[key]))
+    allowed = set(FUSION_KEYS) | set(PARAMETERS)
+    unknown = sorted(set(spec.fusion) - allowed)
+    if unknown:
+        raise SpecError(f"unknown fusion option(s) {unknown}; allowed: {', '.join(sorted(allowed))}")
+    if spec.fusion.get("colors", "generated") not in ("generated", "image"):
+        raise SpecError(f"fusion.colors must be 'generated' or 'image', got {spec.fusion['colors']!r}")
+    if "procedural" in (spec.editor.name, spec.lifter.name):
+        edit_parameters(spec)
+    geometry = typed_config(BlendConfig, {**(_FAST_GEOMETRY if fast else {}), **spec.fusion.get("geometry", {})},
+                            "fusion.geometry", skip=("progress", "seed"))
+    texture = typed_config(HarmonizationConfig, {**(_FAST_TEXTURE if fast else {}), **spec.fusion.get("texture", {})},
+                           "fusion.texture", skip=("progress", "seed"))
+    geometry = replace(geometry, progress=progress, seed=spec.seed)
+    texture = replace(texture, progress=progress, seed=spec.seed)
+    if out is not None:
+        check_output_folder(out, inputs, OUTPUTS)
+    return Plan(geometry, texture, editor, lifter, tuple(inputs))
+
+
+_FAST_GEOMETRY = {"iterations": 150, "image_size": 64, "grid_resolution": 48, "views": 6}
+_FAST_TEXTURE = {"iterations": 300}
+
+
 def run_edit(spec: EditSpec, out: str | Path, progress: bool = True, fast: bool = False) -> EditResult:
     """Run every stage of ``spec``; outputs land in ``out`` (created if needed).
 
-    ``fast`` lowers iterations and resolutions for previews and tests.
+    The spec is checked whole first (:func:`check_spec`); ``fast`` lowers iterations and
+    resolutions for previews and tests. The inputs are never written to.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    plan = check_spec(spec, out, fast, progress)
     report: dict = {"spec": spec.to_dict(), "stages": {}}
     result = EditResult(out, report)
 
@@ -113,37 +192,48 @@ def run_edit(spec: EditSpec, out: str | Path, progress: bool = True, fast: bool 
         write_json(out / "report.json", report)
 
     try:
-        _run(spec, out, progress, fast, result, stage)
-    except BaseException as exc:
-        report["failed"] = {"error": f"{type(exc).__name__}: {exc}"}
+        with protected(plan.inputs):
+            _run(spec, plan, out, fast, result, stage)
+    except KeyboardInterrupt:
+        report.setdefault("interrupted", next(reversed(report["stages"]), "render") if report["stages"] else "render")
+        report["status"] = "interrupted"
         write_json(out / "report.json", report)
         raise
+    except BaseException as exc:
+        report["failed"] = {"error": f"{type(exc).__name__}: {exc}"}
+        report["status"] = "failed"
+        write_json(out / "report.json", report)
+        raise
+    report["status"] = "ok"
+    write_json(out / "report.json", report)
     return result
 
 
-def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResult, stage) -> None:
+def _run(spec: EditSpec, plan: Plan, out: Path, fast: bool, result: EditResult, stage) -> None:
     files = result.files
     # ------------------------------------------------------------ render
     t0 = time.perf_counter()
     original = load_original(spec)
-    editor = make_editor(spec.editor)
+    editor = plan.editor
     spec = resolve_camera(spec, original, editor)
     result.spec = spec
     view = reference_view(spec.camera)
     spp = 16 if fast else 64
-    before = to_srgb(render_pbr(mitsuba_mesh(original), view, spp=spp)["rgb"])
+    before, mask = reference_render(spec, original, view, spp if fast else None)
     files.append(str(write_image(out / "reference.png", before)))
-    stage("render", t0, vertices=len(original.vertices), faces=len(original.faces), camera=asdict(spec.camera))
+    files.append(str(write_image(out / "mask.png", mask)))
+    stage("render", t0, vertices=len(original.vertices), faces=len(original.faces), camera=asdict(spec.camera),
+          **({"scene": spec.scene, "object": spec.object} if spec.object else {}))
 
     # -------------------------------------------------------------- edit
     t0 = time.perf_counter()
-    edited = editor.edit(before, spec, original)
+    edited = editor.edit(before, spec, original, mask=mask)
     files.append(str(write_image(out / "edited.png", edited)))
     stage("edit", t0, backend=spec.editor.name)
 
     # -------------------------------------------------------------- lift
     t0 = time.perf_counter()
-    generated = make_lifter(spec.lifter).lift(edited, spec, original)
+    generated = plan.lifter.lift(edited, spec, original)
     files.append(str(write_mesh(out / "generated.ply", generated.vertices, generated.faces,
                                 vertex_colors=generated.vertex_colors)))
     stage("lift", t0, backend=spec.lifter.name, vertices=len(generated.vertices))
@@ -159,9 +249,10 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     alignment = align_similarity(v_e, f_e, v_o, f_o, seed=spec.seed, source_colors=colors_e,
                                  target_colors=transfer_colors(v_o, original))
     aligned = alignment.apply(v_e)
+    overlap = check_overlap(aligned, f_e, v_o, f_o, "the generated mesh, once aligned,")
     files.append(str(write_mesh(out / "aligned.ply", aligned, f_e, vertex_colors=colors_e)))
     stage("align", t0, scale=alignment.scale, rms=alignment.rms, inliers=alignment.inlier_fraction,
-          matrix=alignment.matrix.tolist(), notes=notes)
+          matrix=alignment.matrix.tolist(), overlap=overlap, notes=notes)
 
     # ----------------------------------------------------------- extract
     t0 = time.perf_counter()
@@ -175,26 +266,41 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
 
     # ------------------------------------------------------ fuse: geometry
     t0 = time.perf_counter()
-    cfg = BlendConfig(progress=progress, seed=spec.seed, **_blend_options(spec, fast))
-    boolean, blend = fuse_geometry((v_o, f_o), region, (aligned, f_e), boolean_op, cfg, check_region=False)
+    boolean, blend = fuse_geometry((v_o, f_o), region, (aligned, f_e), boolean_op, plan.geometry, check_region=False)
     geometry = save_geometry_outputs(out / "geometry", boolean, blend, (aligned, f_e), (v_o, f_o),
                                      views=2 if fast else 4)
     stage("geometry", t0, **{k: geometry["fused"][k] for k in ("dihedral_seam_max", "step_max_rel", "watertight",
                                                              "self_intersecting_pairs", "original_faces",
                                                              "original_faces_verbatim")},
-          boolean_dihedral_seam_max=geometry["boolean"]["dihedral_seam_max"],
+          boolean_dihedral_seam_max=geometry["boolean"]["dihedral_seam_max"], interrupted=blend.interrupted,
           **{k: geometry[k] for k in ("output", "rejected", "attempts", "notes")})
+    if blend.interrupted:              # Ctrl-C in the loop: the best mesh so far is written; stop here
+        result.report["interrupted"] = "geometry"
+        raise KeyboardInterrupt
 
     # ------------------------------------------------------- fuse: texture
     t0 = time.perf_counter()
     colors = objects.TexturedMesh(aligned, f_e, vertex_colors=colors_e)
-    tex_cfg = HarmonizationConfig(progress=progress, seed=spec.seed, **_texture_options(spec, fast))
+    tex_cfg = plan.texture
     # fusion.colors = "image": the new region's colours from the edited image, projected through the camera
     projection = (edited, view) if spec.fusion.get("colors", "generated") == "image" else None
     fused, texture_report = fuse_texture(blend.vertices, blend.faces, original, colors, out, tex_cfg,
                                          texture_size=1024, seed=spec.seed, image_projection=projection)
     result.fused = fused
+    texture_report.update(rendered_seam(out / "fused.glb", original, boolean.seam_points, blend, fast))
+    if spec.object:
+        from .export import load_glb_back
+        from .scene import scene_object
+        from .scene_export import write_edited_scene
+
+        obj = scene_object(spec.scene, spec.object, spec.scene_params)
+        edited_scene = write_edited_scene(out, obj, load_glb_back(out / "fused.glb"))
+        files.append(str(edited_scene))
+        result.report["scene_edited"] = str(edited_scene)
     stage("texture", t0, **texture_report)
+    if texture_report["interrupted"]:  # the GLB with the colours so far is written; stop before the pictures
+        result.report["interrupted"] = "texture"
+        raise KeyboardInterrupt
 
     # ----------------------------------------------------------- pictures
     t0 = time.perf_counter()
@@ -203,6 +309,19 @@ def _run(spec: EditSpec, out: Path, progress: bool, fast: bool, result: EditResu
     stage("pictures", t0)
     if blend.rejected:
         raise InvalidResult(rejection_message(geometry))
+
+
+def reference_render(spec: EditSpec, original: objects.TexturedMesh, view: cameras.View,
+                     spp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The reference image (sRGB) and the edited object's mask in it: for a scene object the
+    scene's own render (``spp`` None: the scene's sampler's), else M_o under the studio lights."""
+    if spec.object:
+        from .scene import load_scene, object_mask, render_scene
+
+        scene = load_scene(spec.scene, spec.scene_params)
+        return to_srgb(render_scene(scene, spp)), object_mask(scene, spec.object)
+    image = to_srgb(render_pbr(mitsuba_mesh(original), view, spp=spp or 64)["rgb"])
+    return image, render_mesh_pass(original.vertices, original.faces, view)["coverage"][..., 0]
 
 
 def _colors_on(generated: objects.TexturedMesh, welded: np.ndarray) -> np.ndarray:
@@ -215,18 +334,6 @@ def _colors_on(generated: objects.TexturedMesh, welded: np.ndarray) -> np.ndarra
     return generated.vertex_colors[idx]
 
 
-def _blend_options(spec: EditSpec, fast: bool) -> dict:
-    opts = {"iterations": 150, "image_size": 64, "grid_resolution": 48, "views": 6} if fast else {}
-    opts.update({k: v for k, v in spec.fusion.get("geometry", {}).items()})
-    return opts
-
-
-def _texture_options(spec: EditSpec, fast: bool) -> dict:
-    opts = {"iterations": 300} if fast else {}
-    opts.update({k: v for k, v in spec.fusion.get("texture", {}).items()})
-    return opts
-
-
 def _pictures(out: Path, original, fused, boolean, blend, spec: EditSpec, spp: int) -> list[str]:
     """Before/after renders, normal-map panels and a seam heat map from the reference view and a close-up."""
     files = []
@@ -236,8 +343,15 @@ def _pictures(out: Path, original, fused, boolean, blend, spec: EditSpec, spp: i
                         axis=tuple(_seam_axis(blend)), fill=0.5)[0]
     fused_meshes = [mitsuba_mesh(part) for part in fused]
     for tag, v in (("reference", view), ("closeup", close)):
-        after = to_srgb(render_pbr(fused_meshes, v, spp=spp)["rgb"])
-        before = to_srgb(render_pbr(mitsuba_mesh(original), v, spp=spp)["rgb"])
+        if tag == "reference" and spec.object:   # the two scenes, each through its own sensor and lights
+            from .scene import load_scene, render_scene
+
+            before = read_image(out / "reference.png")
+            edited = load_scene(out / "scene_edited.xml", spec.scene_params)
+            after = to_srgb(render_scene(edited, spp if spp < 64 else None))
+        else:
+            after = to_srgb(render_pbr(fused_meshes, v, spp=spp)["rgb"])
+            before = to_srgb(render_pbr(mitsuba_mesh(original), v, spp=spp)["rgb"])
         files.append(str(write_image(out / f"before_{tag}.png", before)))
         files.append(str(write_image(out / f"after_{tag}.png", after)))
         n_b = render_mesh_pass(boolean.vertices, boolean.faces, v)
@@ -246,7 +360,21 @@ def _pictures(out: Path, original, fused, boolean, blend, spec: EditSpec, spp: i
                                 normal_to_rgb(n_a["normal"], n_a["coverage"])], axis=1)
         files.append(str(write_image(out / f"normals_{tag}.png", panel)))
         files.append(str(write_image(out / f"seam_heatmap_{tag}.png", seam_heatmap(blend.vertices, blend.faces, v))))
+        covered = (n_a["coverage"][..., 0] > 0.5) & (render_mesh_pass(original.vertices, original.faces, v)
+                                                     ["coverage"][..., 0] > 0.5)
+        files.append(str(write_image(out / f"texture_heatmap_{tag}.png", delta_e_map(after, before, covered))))
     return files
+
+
+def rendered_seam(glb: Path, original, seam_points: np.ndarray, blend, fast: bool = False) -> dict:
+    """The texture seam as it is seen (:mod:`cm_mitsuba.texture_seam`) in renders of the GLB written,
+    read back by glTF's rules: the texture stage's headline figures."""
+    from .io import load_glb_parts
+    from .texture_seam import closeup_views, render_closeups, seam_figures
+
+    views = closeup_views(seam_points, blend.vertices, blend.faces, views=2 if fast else 3, size=128 if fast else 256)
+    figures = seam_figures(render_closeups(load_glb_parts(glb), original, views, spp=32 if fast else 256))
+    return {f"rendered_{k}": v for k, v in figures.items()}
 
 
 def _seam_axis(blend) -> np.ndarray:
@@ -275,10 +403,9 @@ def seam_heatmap(vertices: np.ndarray, faces: np.ndarray, view) -> np.ndarray:
 
 
 def write_summary(out: Path) -> Path:
-    """summary.png: reference | edited | fused (reference view), then the close-up before | after |
-    normals (Boolean, blended) | seam heat map, each row scaled to one height."""
-    from .io import read_image
-
+    """summary.png: reference | edited | fused (reference view), then the close-up before | after
+    (same view, same lights) | normals (Boolean, blended) | seam heat map (dihedral angles) |
+    texture heat map (CIEDE2000 of after against before), each row scaled to one height."""
     def row(names: list[str], height: int) -> np.ndarray:
         images = []
         for name in names:
@@ -289,7 +416,8 @@ def write_summary(out: Path) -> Path:
         return np.concatenate([i[:h] for i in images], axis=1)
 
     top = row(["reference.png", "edited.png", "after_reference.png"], 256)
-    bottom = row(["before_closeup.png", "after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png"], 192)
+    bottom = row(["before_closeup.png", "after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png",
+                  "texture_heatmap_closeup.png"], 192)
     width = max(top.shape[1], bottom.shape[1])
     pad = lambda a: np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0)), constant_values=1.0)  # noqa: E731
     return write_image(out / "summary.png", np.concatenate([pad(top), pad(bottom)], axis=0))

@@ -141,18 +141,13 @@ def normal_to_rgb(normal: np.ndarray, coverage: np.ndarray | None = None) -> np.
     return img
 
 
-def camera_from_scene(path: str):
-    """The first sensor of a Mitsuba scene XML as a :class:`~cm_mitsuba.spec.Camera`."""
-    import os
-
+def camera_from_scene(path: str, params: dict | None = None):
+    """The first sensor of a Mitsuba scene XML (loaded with ``params``, its ``<default>``
+    values) as a :class:`~cm_mitsuba.spec.Camera`."""
+    from .scene import load_scene
     from .spec import Camera, SpecError
 
-    if not os.path.isfile(path):
-        raise SpecError(f"scene file not found: {path}")
-    try:
-        scene = mi.load_file(path)
-    except RuntimeError as exc:
-        raise SpecError(f"cannot load scene {path}: {str(exc).splitlines()[-1]}") from None
+    scene = load_scene(path, params)
     if not scene.sensors():
         raise SpecError(f"scene {path} has no sensor; add the reference camera as a <sensor>")
     sensor = scene.sensors()[0]

@@ -7,6 +7,7 @@ backends that edit the image and lift it to 3D, and fusion parameters.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,6 +36,18 @@ class Camera:
     width: int = 512
     height: int = 512
 
+    def __post_init__(self):
+        if not (isinstance(self.width, int) and isinstance(self.height, int)) or min(self.width, self.height) < 8:
+            raise SpecError(f"camera size {self.width}x{self.height} must be integers of at least 8 pixels")
+        if not 0 < float(self.fov) < 180:
+            raise SpecError(f"camera.fov must lie in (0, 180) degrees, got {self.fov}")
+        for name in ("origin", "target", "up"):
+            value = getattr(self, name)
+            if value is not None and (len(value) != 3 or not all(math.isfinite(float(x)) for x in value)):
+                raise SpecError(f"camera.{name} must be three finite numbers, got {value!r}")
+        if self.origin is not None and tuple(map(float, self.origin)) == tuple(map(float, self.target)):
+            raise SpecError("camera.origin and camera.target are the same point; the camera must look somewhere")
+
 
 @dataclass
 class Arrow:
@@ -54,14 +67,19 @@ class Backend:
 
 @dataclass
 class EditSpec:
-    """Everything one edit needs. ``mesh`` is a file path (or ``builtin:NAME``).
+    """Everything one edit needs: ``mesh``, a file path (or ``builtin:NAME``), or a ``scene``
+    and the ``object`` in it.
 
-    ``scene`` optionally names a Mitsuba scene XML holding the object, lights and
-    the reference sensor; its first sensor then replaces ``camera``.
+    ``scene`` names a Mitsuba scene XML; its first sensor replaces ``camera``. With
+    ``object``, the id of one of its shapes, that shape (its mesh and BSDF) is what is edited,
+    the reference is the scene's own render and the edited scene is written back
+    (:mod:`cm_mitsuba.scene`); without, the scene only lends the edit its sensor.
     """
 
-    mesh: str
+    mesh: str = ""
     scene: str = ""
+    object: str = ""
+    scene_params: dict = field(default_factory=dict)   # the scene's <default> values, e.g. {"res": 128}
     operation: str = "insert"
     prompt: str = ""
     arrows: list[Arrow] = field(default_factory=list)
@@ -72,45 +90,154 @@ class EditSpec:
     seed: int = 0
 
     def __post_init__(self):
+        if self.object and not self.scene:
+            raise SpecError(f'"object": {self.object!r} names a shape of a scene: give the scene file as "scene"')
+        if self.object and self.mesh:
+            raise SpecError('give either "mesh" or a "scene" and its "object", not both: the object is the mesh')
+        if not self.mesh and not self.object:
+            raise SpecError('the edit spec needs "mesh" (a mesh file or "builtin:cube") or a "scene" and the '
+                            '"object" in it to edit')
         if self.operation not in OPERATIONS:
             raise SpecError(f"operation {self.operation!r} is not one of {', '.join(OPERATIONS)}")
         if self.operation == "drag" and not self.arrows:
             raise SpecError("a drag edit needs at least one arrow: \"arrows\": [{\"start\": [x, y], \"end\": [x, y]}]")
-        if self.camera.width < 8 or self.camera.height < 8:
-            raise SpecError(f"camera size {self.camera.width}x{self.camera.height} is too small (>= 8 pixels)")
+        if not isinstance(self.fusion, dict):
+            raise SpecError(f"fusion must be a JSON object of options, got {_kind(self.fusion)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     def __repr__(self) -> str:
-        return (f"EditSpec({self.operation}, mesh={self.mesh!r}, editor={self.editor.name}, "
+        what = f"object={self.object!r} of {Path(self.scene).name}" if self.object else f"mesh={self.mesh!r}"
+        return (f"EditSpec({self.operation}, {what}, editor={self.editor.name}, "
                 f"lifter={self.lifter.name}, prompt={self.prompt!r})")
 
 
+def _kind(value) -> str:
+    return "a list" if isinstance(value, list) else "an object" if isinstance(value, dict) else \
+        f"{type(value).__name__} {value!r}"
+
+
+def typed_value(value, annotation, where: str):
+    """``value`` checked against a dataclass field's annotation (int, float, bool, str, tuples of
+    numbers, ``X | None``), converted where JSON cannot say it (a list for a tuple); SpecError else."""
+    import typing
+
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return typed_value(value, inner[0], where)
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise SpecError(f"{where} must be true or false, got {_kind(value)}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SpecError(f"{where} must be an integer, got {_kind(value)}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+            raise SpecError(f"{where} must be a number, got {_kind(value)}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise SpecError(f"{where} must be a string, got {_kind(value)}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise SpecError(f"{where} must be a list, got {_kind(value)}")
+        items = list(value)
+        if args and args[-1] is not Ellipsis and len(items) != len(args):
+            raise SpecError(f"{where} must have {len(args)} entries, got {len(items)}")
+        kinds = [args[0]] * len(items) if args and args[-1] is Ellipsis else list(args)
+        return tuple(typed_value(x, k, f"{where}[{i}]") for i, (x, k) in enumerate(zip(items, kinds)))
+    if origin is dict or annotation is dict:
+        if not isinstance(value, dict):
+            raise SpecError(f"{where} must be a JSON object, got {_kind(value)}")
+        return dict(value)
+    return value
+
+
+def typed_config(cls, options, where: str, skip: tuple[str, ...] = ()):
+    """A ``cls`` dataclass (a stage's configuration) from JSON-like ``options``: unknown keys are
+    named with the allowed ones, every value is type-checked (:func:`typed_value`) and the class'
+    own range checks turn into SpecError naming ``where``."""
+    import dataclasses
+    import typing
+
+    if not isinstance(options, dict):
+        raise SpecError(f"{where} must be a JSON object, got {_kind(options)}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in skip}
+    unknown = sorted(set(options) - set(fields))
+    if unknown:
+        raise SpecError(f"unknown setting(s) {unknown} in {where}; allowed: {', '.join(sorted(fields))}")
+    missing = [k for k, f in fields.items() if f.default is dataclasses.MISSING
+               and f.default_factory is dataclasses.MISSING and k not in options]
+    if missing:
+        raise SpecError(f"{where} needs {', '.join(repr(k) for k in missing)}")
+    hints = typing.get_type_hints(cls)
+    values = {k: typed_value(v, hints[k], f"{where}.{k}") for k, v in options.items()}
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:
+        raise SpecError(f"{where}: {exc}") from None
+
+
+def _backend(value, role: str) -> Backend:
+    if isinstance(value, str):
+        return Backend(value)
+    if not isinstance(value, dict):
+        raise SpecError(f'"{role}" must be a backend name or {{"name": ..., "options": {{...}}}}, got {_kind(value)}')
+    backend = typed_config(Backend, value, role)
+    if not isinstance(backend.options, dict):
+        raise SpecError(f"{role}.options must be a JSON object")
+    return backend
+
+
 def spec_from_dict(data: dict, base: str | os.PathLike | None = None) -> EditSpec:
-    """An :class:`EditSpec` from plain data; relative paths resolve against ``base``."""
+    """An :class:`EditSpec` from plain data; relative paths resolve against ``base``.
+
+    Every field is checked here, before anything runs: unknown fields are named with the
+    allowed ones, types and ranges are checked (a camera width must be an integer >= 8, a
+    seed an integer...). The fusion options are checked against the stages' configurations
+    by :func:`cm_mitsuba.pipeline.check_spec` (run_edit calls it first).
+    """
     if not isinstance(data, dict):
-        raise SpecError("an edit spec must be a JSON object")
+        raise SpecError(f"an edit spec must be a JSON object, got {_kind(data)}")
     known = set(EditSpec.__dataclass_fields__)
     unknown = set(data) - known
     if unknown:
         raise SpecError(f"unknown edit-spec field(s) {sorted(unknown)}; allowed: {sorted(known)}")
-    if "mesh" not in data:
-        raise SpecError('the edit spec needs "mesh": a mesh file or "builtin:cube"')
+    if "mesh" not in data and "object" not in data:
+        raise SpecError('the edit spec needs "mesh" (a mesh file or "builtin:cube") or a "scene" and the '
+                        '"object" in it to edit')
     d = dict(data)
-    mesh = str(d["mesh"])
-    if base is not None and not mesh.startswith("builtin:") and not os.path.isabs(mesh):
+    for key in ("mesh", "scene", "object", "operation", "prompt"):
+        if key in d:
+            d[key] = typed_value(d[key], str, key)
+    if "seed" in d:
+        d["seed"] = typed_value(d["seed"], int, "seed")
+    mesh = d.get("mesh", "")
+    if mesh and base is not None and not mesh.startswith("builtin:") and not os.path.isabs(mesh):
         mesh = str(Path(base) / mesh)
     d["mesh"] = mesh
     if d.get("scene") and base is not None and not os.path.isabs(d["scene"]):
         d["scene"] = str(Path(base) / d["scene"])
-    try:
-        d["camera"] = Camera(**d.get("camera", {}))
-        d["arrows"] = [Arrow(tuple(a["start"]), tuple(a["end"])) for a in d.get("arrows", [])]
-        d["editor"] = Backend(**d["editor"]) if isinstance(d.get("editor"), dict) else Backend(d.get("editor", "procedural"))
-        d["lifter"] = Backend(**d["lifter"]) if isinstance(d.get("lifter"), dict) else Backend(d.get("lifter", "procedural"))
-    except (TypeError, KeyError) as exc:
-        raise SpecError(f"malformed edit spec: {exc}") from None
+    d["camera"] = typed_config(Camera, d.get("camera", {}), "camera")
+    arrows = d.get("arrows", [])
+    if not isinstance(arrows, list):
+        raise SpecError(f'"arrows" must be a list of {{"start": [x, y], "end": [x, y]}}, got {_kind(arrows)}')
+    d["arrows"] = [typed_config(Arrow, a, f"arrows[{i}]") for i, a in enumerate(arrows)]
+    d["editor"] = _backend(d.get("editor", "procedural"), "editor")
+    d["lifter"] = _backend(d.get("lifter", "procedural"), "lifter")
+    d["fusion"] = typed_value(d.get("fusion", {}), dict, "fusion")
+    d["scene_params"] = typed_value(d.get("scene_params", {}), dict, "scene_params")
+    for key, value in d["scene_params"].items():
+        if isinstance(value, (dict, list)) or value is None:
+            raise SpecError(f"scene_params.{key} must be a number, string or boolean (a <default> value of the "
+                            f"scene), got {_kind(value)}")
     if base is not None:  # file options of backends (the files backend) are relative to the spec too
         for backend in (d["editor"], d["lifter"]):
             for key in ("image", "mesh"):

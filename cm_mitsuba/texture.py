@@ -260,6 +260,7 @@ class HarmonizationResult:
     history: dict[str, list[float]]
     seconds: float
     config: HarmonizationConfig
+    interrupted: bool = False       # stopped by Ctrl-C before the last iteration
     _base: tuple = field(repr=False, default=())
 
     def evaluate(self, points: np.ndarray) -> np.ndarray:
@@ -287,7 +288,7 @@ def _indices(a: np.ndarray) -> mi.UInt32:
 
 
 def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=None,
-                      config: HarmonizationConfig | None = None, **overrides) -> HarmonizationResult:
+                      config: HarmonizationConfig | None = None, freedom=None, **overrides) -> HarmonizationResult:
     """Harmonise the colours of a new region against a preserved region.
 
     ============ ==============================================================
@@ -297,6 +298,10 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
     pr_colors    (M, C) their colours (fixed).
     new_normals  optional (N, 3) surface normals (tangent finite differences).
     config       :class:`HarmonizationConfig`; keyword ``overrides`` replace fields.
+    freedom      optional (N,) weights in [0, 1] of the residual per sample: a new
+                 sample's colour is C_init + freedom x R. 0 keeps a sample's initial
+                 colour (new surface that still lies on M_o keeps M_o's texture);
+                 default 1 everywhere.
     ============ ==============================================================
     """
     cfg = config or HarmonizationConfig()
@@ -319,6 +324,9 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
         if c.min() < 0.0 or c.max() > 1.0:
             raise TextureInputError(f"{name} must lie in [0, 1] (got [{c.min():.3g}, {c.max():.3g}]); "
                                     "rescale 8-bit colours by 1/255")
+    free = np.ones(len(p_new)) if freedom is None else np.asarray(freedom, np.float64).reshape(-1)
+    if free.shape != (len(p_new),) or not (np.isfinite(free).all() and (free >= 0).all() and (free <= 1).all()):
+        raise TextureInputError(f"freedom must be ({len(p_new)},) weights in [0, 1]")
     normals = None
     if new_normals is not None:
         normals = _check_array("new_normals", new_normals, 3)
@@ -370,54 +378,65 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
     with dr.suspend_grad():
         pr_loss_space = _to_loss_space(_floats(c_pr), cfg.space)
         dev_p, dev_c = _floats(p_new), _floats(c_new)
+        dev_free = mi.Float(free.astype(np.float32))
         dev_frames = [_floats(frames[:, k]) for k in range(k_dirs)]
         dev_g0 = [_floats(grad_ori[:, k]) for k in range(k_dirs)]
         dev_band_c, dev_band_w = _floats(band_target), mi.Float(band_w.astype(np.float32))
-        dr.eval(pr_loss_space, dev_p, dev_c, dev_frames, dev_g0, dev_band_c, dev_band_w)
+        dr.eval(pr_loss_space, dev_p, dev_c, dev_free, dev_frames, dev_g0, dev_band_c, dev_band_w)
     rng = np.random.default_rng(cfg.seed)
     b = min(cfg.batch, n)
     history: dict[str, list[float]] = {"iteration": [], "total": [], "distribution": [], "grad": [], "boundary": []}
-    bar = tqdm(range(cfg.iterations), disable=not cfg.progress, desc="texture", leave=False)
-    for it in bar:
-        idx = _indices(rng.choice(n, b, replace=False) if b < n else np.arange(n))
-        p = _take(dev_p, idx)
-        # One field evaluation per point group: slicing a joint drjit.nn output with
-        # gathers breaks its backward pass in Dr.Jit 1.5 ("dirty variable").
-        colors = [c + r for c, r in zip(_take(dev_c, idx), residual.eval(*p))]
-        terms = {}
-        if cfg.w_distribution > 0:
-            pidx = _indices(rng.choice(len(c_pr), min(cfg.pr_batch, len(c_pr)), replace=False))
-            terms["distribution"] = distribution_loss(_to_loss_space(colors, cfg.space), _take(pr_loss_space, pidx),
-                                                      cfg.sigma, cfg.kde_queries)
-        if cfg.theta_grad > 0:
-            g_new, g_ori = [], []
-            for k in range(k_dirs):
-                t = _take(dev_frames[k], idx)
-                plus = residual.eval(*[a + h_op * d for a, d in zip(p, t)])
-                minus = residual.eval(*[a - h_op * d for a, d in zip(p, t)])
-                g0 = _take(dev_g0[k], idx)
-                g_ori += g0
-                g_new += [g + (rp - rm) * inv_2h for g, rp, rm in zip(g0, plus, minus)]
-            terms["grad"] = gradient_loss(g_new, g_ori, gamma_op)
-        if use_boundary:
-            bidx = rng.choice(len(band), min(cfg.boundary_batch, len(band)), replace=False)
-            sel, bsel = _indices(band[bidx]), _indices(bidx)
-            c_band = [c + r for c, r in zip(_take(dev_c, sel), residual.eval(*_take(dev_p, sel)))]
-            terms["boundary"] = boundary_loss(c_band, _take(dev_band_c, bsel), dr.gather(mi.Float, dev_band_w, bsel))
-        weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary}
-        total = sum(weights[k] * v for k, v in terms.items())
-        dr.backward(total)
-        opt.step()
-        residual.pull(opt)
+    # a bar on a terminal only (disable=None: quiet when stderr is a log)
+    bar = tqdm(range(cfg.iterations), disable=None if cfg.progress else True, desc="texture", leave=False)
+    interrupted = False
+    try:
+        for it in bar:
+            idx = _indices(rng.choice(n, b, replace=False) if b < n else np.arange(n))
+            p = _take(dev_p, idx)
+            w = dr.gather(mi.Float, dev_free, idx)
+            # One field evaluation per point group: slicing a joint drjit.nn output with
+            # gathers breaks its backward pass in Dr.Jit 1.5 ("dirty variable").
+            colors = [c + w * r for c, r in zip(_take(dev_c, idx), residual.eval(*p))]
+            terms = {}
+            if cfg.w_distribution > 0:
+                pidx = _indices(rng.choice(len(c_pr), min(cfg.pr_batch, len(c_pr)), replace=False))
+                terms["distribution"] = distribution_loss(_to_loss_space(colors, cfg.space), _take(pr_loss_space, pidx),
+                                                          cfg.sigma, cfg.kde_queries)
+            if cfg.theta_grad > 0:
+                g_new, g_ori = [], []
+                for k in range(k_dirs):
+                    t = _take(dev_frames[k], idx)
+                    plus = residual.eval(*[a + h_op * d for a, d in zip(p, t)])
+                    minus = residual.eval(*[a - h_op * d for a, d in zip(p, t)])
+                    g0 = _take(dev_g0[k], idx)
+                    g_ori += g0
+                    g_new += [g + w * (rp - rm) * inv_2h for g, rp, rm in zip(g0, plus, minus)]
+                terms["grad"] = gradient_loss(g_new, g_ori, gamma_op)
+            if use_boundary:
+                bidx = rng.choice(len(band), min(cfg.boundary_batch, len(band)), replace=False)
+                sel, bsel = _indices(band[bidx]), _indices(bidx)
+                w_band = dr.gather(mi.Float, dev_free, sel)
+                c_band = [c + w_band * r for c, r in zip(_take(dev_c, sel), residual.eval(*_take(dev_p, sel)))]
+                terms["boundary"] = boundary_loss(c_band, _take(dev_band_c, bsel), dr.gather(mi.Float, dev_band_w, bsel))
+            weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary}
+            total = sum(weights[k] * v for k, v in terms.items())
+            dr.backward(total)
+            opt.step()
+            residual.pull(opt)
 
-        if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-            history["iteration"].append(it)
-            history["total"].append(float(total[0]))
-            for key in ("distribution", "grad", "boundary"):
-                history[key].append(float(terms[key][0]) if key in terms else 0.0)
-            bar.set_postfix(loss=f"{history['total'][-1]:.4g}")
+            if it % cfg.log_every == 0 or it == cfg.iterations - 1:
+                history["iteration"].append(it)
+                history["total"].append(float(total[0]))
+                for key in ("distribution", "grad", "boundary"):
+                    history[key].append(float(terms[key][0]) if key in terms else 0.0)
+                bar.set_postfix(loss=f"{history['total'][-1]:.4g}")
+    except KeyboardInterrupt:       # keep what the field has learnt so far; the caller reports it
+        interrupted = True
+    finally:
+        bar.close()
 
-    out = np.clip(c_new + residual.eval_numpy(p_new), 0.0, 1.0)  # float64, like the checked inputs
+    out = np.clip(c_new + free[:, None] * residual.eval_numpy(p_new), 0.0, 1.0)  # float64, like the inputs
     return HarmonizationResult(colors=out, preserved_colors=pr_out, residual=residual, history=history,
-                               seconds=time.perf_counter() - start, config=cfg,
+                               seconds=time.perf_counter() - start, config=cfg, interrupted=interrupted,
                                _base=(p_new, c_new, spacing, tree_new))
+

@@ -38,10 +38,12 @@ def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int)
 def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
                  reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
                  texture_size: int = 1024, samples: int = 4000, seed: int = 0,
-                 blend: float = 0.01, image_projection: tuple | None = None,
+                 blend: float = 0.01, on_original: float = 0.002, image_projection: tuple | None = None,
                  palette: float | None = 0.3) -> tuple[list[TexturedMesh], dict]:
     """Harmonise and bake M_t^new; write ``fused.glb`` and the atlas into ``out``.
 
+    New surface within ``on_original`` (x diagonal) of M_o keeps M_o's texture exactly;
+    beyond, M_e's colours fade in over ``blend`` and harmonisation acts with them.
     ``image_projection=(edited_image, view)`` takes the new region's initial base
     colour from the edited reference image where the camera sees it (M_e's colours
     elsewhere), instead of from M_e alone. Returns the GLB's parts read back (for
@@ -72,11 +74,16 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     tri = fused_vertices[fused_faces]
     face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
+    def off_original(points: np.ndarray) -> np.ndarray:
+        """0 on M_o's surface (within ``on_original`` of it: the re-made band where the reference
+        keeps M_o's shape), rising to 1 over ``blend`` of the diagonal beyond."""
+        _, _, d2 = closest_surface_points(points, original.vertices, original.faces)
+        return np.clip((np.sqrt(d2) - on_original * diag) / (blend * diag), 0.0, 1.0)
+
     def initial(points: np.ndarray) -> np.ndarray:
         # New surface that still lies on M_o (the re-made band away from the fillet) keeps M_o's
         # texture; it fades into M_e's colours over `blend` of distance from M_o's surface.
-        _, _, d2 = closest_surface_points(points, original.vertices, original.faces)
-        w = np.clip(np.sqrt(d2) / (blend * diag), 0.0, 1.0)[:, None]
+        w = off_original(points)[:, None]
         generated = transfer_colors(points, reference, pbr=True)
         if image_projection is not None:
             image, view = image_projection
@@ -90,17 +97,21 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     new_colors = initial(new_points)
     pr_colors = transfer_colors(pr_points, original, pbr=True)
     seconds = {"transfer": lap()}
-    result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, config)
+    # Harmonisation acts where the surface is new; on M_o's surface it keeps M_o's texture.
+    result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, config,
+                               freedom=off_original(new_points))
     seconds["harmonise"] = lap()
     # Baked per texel from the full-detail initial colours plus the harmonising residual field
-    # (the samples alone would blur texture detail finer than their spacing).
-    field = lambda p: np.clip(initial(p) + result.residual.eval_numpy(p), 0.0, 1.0)  # noqa: E731
+    # (the samples alone would blur texture detail finer than their spacing), gated the same way.
+    field = lambda p: np.clip(initial(p) + off_original(p)[:, None] * result.residual.eval_numpy(p),  # noqa: E731
+                              0.0, 1.0)
     atlas = bake_new_region(fused_vertices, new_f, field, texture_size=texture_size, max_size=4 * texture_size)
     seconds["bake"] = lap()
     export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image)
     seconds["export"] = lap()
     write_image(out / "texture" / "new_base_color.png", atlas.image[..., :3])
     report = texture_report(new_points, new_colors, result.colors, pr_points, pr_colors)
+    report["interrupted"] = result.interrupted
     report.update(preserved_faces=len(regions.preserved_faces), new_faces=len(regions.new_faces), timings=seconds)
     write_json(out / "texture" / "texture.json", report)
     return list(load_glb_back(out / "fused.glb").values()), report

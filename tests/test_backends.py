@@ -329,6 +329,20 @@ def test_command_editor_runs_a_program(tmp_path):
     assert np.abs(out - (1 - img)).max() <= 1 / 255 + 1e-6
 
 
+def test_command_editor_gets_the_mask(tmp_path):
+    cmd = script(tmp_path, "masked.py", """
+        import shutil, sys
+        shutil.copy(sys.argv[1], sys.argv[2])
+    """) + " {mask} {output}"
+    spec = EditSpec(mesh="x", camera=CAMERA)
+    mask = np.zeros((48, 48), np.float32)
+    mask[10:30, 5:20] = 1.0
+    out = CommandEditor({"command": cmd}).edit(np.zeros((48, 48, 3)), spec, None, mask=mask)
+    assert np.array_equal(out[..., 0], mask) and np.array_equal(out[..., 2], mask)
+    everywhere = CommandEditor({"command": cmd}).edit(np.zeros((48, 48, 3)), spec, None)
+    assert (everywhere == 1.0).all()     # no mask given: the whole image may change
+
+
 def test_command_lifter_reads_the_mesh(tmp_path):
     cmd = script(tmp_path, "lift.py", """
         import sys, trimesh
@@ -361,8 +375,10 @@ def test_command_errors(tmp_path):
         CommandLifter({"command": lazy + " {output}"}).lift(img, spec, None)
     with pytest.raises(BackendError, match="command not found"):
         CommandEditor({"command": "no-such-program-xyz {input}"}).edit(img, spec, None)
-    with pytest.raises(SpecError, match=r"unknown placeholder \{mask\}"):
-        CommandEditor({"command": lazy + " {mask}"}).edit(img, spec, None)
+    with pytest.raises(SpecError, match=r"unknown placeholder \{depth\}"):
+        CommandEditor({"command": lazy + " {depth}"}).edit(img, spec, None)
+    with pytest.raises(SpecError, match="the lifter's command has no mask"):
+        CommandLifter({"command": lazy + " {mask} {output}"}).lift(img, spec, None)
     with pytest.raises(SpecError, match='needs the option "command"'):
         CommandEditor({"timeout": 5})
     with pytest.raises(SpecError, match="output_suffix '.fbx'"):

@@ -245,14 +245,16 @@ def test_vertex_color_and_constant_sources(tmp_path):
     got = sample_texture(pres.texture, pres.uv)
     want = _linear_field(box.vertices)(pres.vertices.astype(np.float64))
     assert np.abs(got - want).max() < 0.02
-    assert np.allclose(sample_texture(pres.metallic_roughness, pres.uv)[:, 1:], [0.3, 0.2], atol=0.5 / 255 + 1e-3)
+    # constant roughness/metallic are written as the factors, with no texture (viewers that read only
+    # factors show the same material)
+    assert pres.metallic_roughness is None and (pres.roughness, pres.metallic) == pytest.approx((0.3, 0.2))
 
     plain = TexturedMesh(box.vertices, box.faces, roughness=0.25, metallic=0.5)
     out = export_glb(tmp_path / "c.glb", v, f, texture_regions(v, f, plain), plain, baked.uv, baked.image)
     parts = load_glb_back(out.path)
     for part in parts.values():
-        # Constant roughness/metallic: exact factors on a white MR texture.
-        assert (part.roughness, part.metallic) == (0.25, 0.5) and (_u8(part.metallic_roughness) == 255).all()
+        # Constant roughness/metallic: exact factors and no metallic-roughness texture.
+        assert (part.roughness, part.metallic) == (0.25, 0.5) and part.metallic_roughness is None
     assert np.array_equal(_u8(parts["preserved"].texture), np.full((4, 4, 3), _u8(GREY)))
 
 

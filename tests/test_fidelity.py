@@ -120,13 +120,19 @@ def test_texture_metrics_read_the_glb(quick, tmp_path):
     fused = load_mesh(folder / "geometry" / "fused.ply")
     views = FM.closeup_views(seam, fused.vertices, fused.faces, views=2, size=128)
     good = FM.seam_figures(FM.render_closeups(parts, original, views, spp=8))
-    # the new material as a renderer that reads only the factors shows it (metallic 1, roughness 1)
+    # The GLB as the exporter once wrote it (the demo's dark region): roughness and metallic in
+    # a metallic-roughness texture, factors 1.0. Read by glTF's rules it looks as the GLB written
+    # now does; a renderer that reads only the factors (metallic 1, roughness 1) shows it dark.
     new = parts["new"]
-    factors_only = dict(parts, new=type(new)(new.vertices, new.faces, uv=new.uv, texture=new.texture,
-                                             roughness=new.roughness, metallic=new.metallic))
-    assert new.metallic == 1.0 and new.metallic_roughness is not None
-    dark = FM.seam_figures(FM.render_closeups(factors_only, original, views, spp=8))
-    assert abs(dark["ring_gap"]) > 10 and abs(good["ring_gap"]) < 5
+    mr = np.ones(new.texture.shape, np.float32) if new.metallic_roughness is None else new.metallic_roughness.copy()
+    mr[..., 1] *= new.roughness             # the effective values: texture x factor
+    mr[..., 2] *= new.metallic
+    as_texture = type(new)(new.vertices, new.faces, uv=new.uv, texture=new.texture, roughness=1.0, metallic=1.0,
+                           metallic_roughness=mr)
+    factors_only = type(new)(new.vertices, new.faces, uv=new.uv, texture=new.texture, roughness=1.0, metallic=1.0)
+    read = FM.seam_figures(FM.render_closeups(dict(parts, new=as_texture), original, views, spp=8))
+    dark = FM.seam_figures(FM.render_closeups(dict(parts, new=factors_only), original, views, spp=8))
+    assert abs(dark["ring_gap"]) > 10 and abs(good["ring_gap"]) < 5 and abs(read["ring_gap"]) < 5
     assert dark["seam_de_median"] > good["seam_de_median"]
     # and the figures come from the file: a GLB whose new texture is inverted measures differently
     scene = trimesh.load(folder / "fused.glb", force="scene", process=False)

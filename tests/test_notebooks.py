@@ -17,7 +17,9 @@ nbclient = pytest.importorskip("nbclient", reason="notebook tests need nbclient 
 pytest.importorskip("ipykernel", reason="notebook tests need ipykernel (pip install -e .[test])")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-NAMES = ["01_insert", "02_delete", "03_texture_harmonization", "04_drag"]
+NAMES = ["01_insert", "02_delete", "03_texture_harmonization", "04_drag", "05_scene_editing"]
+#: notebooks whose scene uses the real meshes beside the project (skipped without them)
+SHARED = {"05_scene_editing": Path(__file__).resolve().parents[2] / "shared" / "meshes"}
 
 
 def _repo_files() -> dict[str, int]:
@@ -60,6 +62,8 @@ def images_per_cell(nb) -> list[tuple[int, int]]:
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_executes_and_shows_images(name, tmp_path, monkeypatch):
     _python3_kernel()
+    if name in SHARED and not SHARED[name].is_dir():
+        pytest.skip(f"{name} edits a scene made of the meshes in {SHARED[name]}, which is not there")
     path = NOTEBOOKS / f"{name}.ipynb"
     nb = nbformat.read(path, as_version=4)
     first = nb.cells[0]

@@ -26,8 +26,12 @@ class BackendError(Failure):
 class ImageEditor(Protocol):
     name: str
 
-    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh) -> np.ndarray:
-        """The edited reference image: (H,W,3) float32 sRGB in [0,1], the shape of ``image``."""
+    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh,
+             mask: np.ndarray | None = None) -> np.ndarray:
+        """The edited reference image: (H,W,3) float32 sRGB in [0,1], the shape of ``image``.
+
+        ``mask`` (H,W) in [0, 1] is where the edited object is seen in ``image`` (in a scene,
+        the other objects are not in it): an editor that can confine its edit uses it."""
 
 
 @runtime_checkable
@@ -43,8 +47,11 @@ def reference_view(camera: Camera) -> View:
     if camera.origin is None:
         raise SpecError("the reference camera has no origin yet: frame it with "
                         "cm_mitsuba.pipeline.resolve_camera(spec, mesh) (run_edit does)")
+    distance = float(np.linalg.norm(np.subtract(camera.origin, camera.target))) or 1.0
+    # clipping planes relative to the camera's distance, so a mesh of any scale is in range
     return View(tuple(float(x) for x in camera.origin), tuple(float(x) for x in camera.target),
-                tuple(float(x) for x in camera.up), float(camera.fov), int(camera.width), int(camera.height))
+                tuple(float(x) for x in camera.up), float(camera.fov), int(camera.width), int(camera.height),
+                near_clip=1e-3 * distance, far_clip=1e3 * distance)
 
 
 def check_options(backend: str, options: dict, allowed: dict[str, str]) -> dict:

@@ -9,6 +9,9 @@ may use these placeholders (after splitting, so a prompt with spaces stays one a
                 edited image (lifter), a PNG in the temporary folder.
 ``{output}``    the file the program must write: ``output.png`` (editor) or
                 ``output.glb`` (lifter; ``output_suffix`` picks another mesh format).
+``{mask}``      the edited object's mask in the reference image (editor only): a PNG,
+                white where the object is seen, black elsewhere (other objects of a
+                scene, background).
 ``{prompt}``    the spec's text prompt.
 ``{seed}``      the spec's seed.
 ``{width}``     the reference camera's width in pixels.
@@ -22,7 +25,9 @@ Literal braces are written ``{{`` and ``}}``.  Example::
 """
 from __future__ import annotations
 
+import os
 import shlex
+import signal
 import subprocess
 import tempfile
 from pathlib import Path
@@ -34,7 +39,7 @@ from ..objects import TexturedMesh
 from ..spec import EditSpec, SpecError
 from .base import BackendError, check_options, check_reference_image, fit_to_camera
 
-PLACEHOLDERS = ("input", "output", "prompt", "seed", "width", "height")
+PLACEHOLDERS = ("input", "output", "mask", "prompt", "seed", "width", "height")
 STDERR_LINES = 5  # how much of a failing program's stderr goes into the error
 
 
@@ -58,29 +63,48 @@ def command_arguments(template: str, values: dict[str, str]) -> list[str]:
 
 def run_command(args: list[str], cwd: Path, timeout: float, output: Path) -> None:
     """Run ``args`` in ``cwd``; :class:`BackendError` unless it exits 0 within ``timeout``
-    seconds and leaves a non-empty ``output``."""
+    seconds and leaves a non-empty ``output``.
+
+    The command runs in a process group of its own: on a timeout or Ctrl-C the whole group is
+    killed (a shell's children too), so nothing it started is left running.
+    """
     shown = shlex.join(args)
     try:
-        done = subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.Popen(args, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
     except FileNotFoundError:
         raise BackendError(f"command not found: {args[0]!r} (install it or give its full path)") from None
     except PermissionError:
         raise BackendError(f"command {args[0]!r} is not executable (chmod +x it or run it through its "
                            "interpreter)") from None
+    try:
+        _, stderr = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
+        _kill_group(proc)
         raise BackendError(f"command timed out after {timeout:g} s: {shown} (raise the \"timeout\" option)") from None
-    if done.returncode != 0:
-        tail = " | ".join(line for line in done.stderr.strip().splitlines()[-STDERR_LINES:]) or "(no stderr)"
-        raise BackendError(f"command exited with status {done.returncode}: {shown}: {tail}")
+    except BaseException:          # Ctrl-C (or anything else): take the whole group down with us
+        _kill_group(proc)
+        raise
+    if proc.returncode != 0:
+        tail = " | ".join(line for line in stderr.strip().splitlines()[-STDERR_LINES:]) or "(no stderr)"
+        raise BackendError(f"command exited with status {proc.returncode}: {shown}: {tail}")
     if not output.is_file() or output.stat().st_size == 0:
         raise BackendError(f"command exited 0 but wrote no {output.name} (pass {{output}} to it): {shown}")
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.communicate()
 
 
 class _Command:
     """Option handling shared by the editor and the lifter."""
 
     name = "command"
-    OPTIONS = {"command": "argument template with {input} {output} {prompt} {seed} {width} {height}",
+    OPTIONS = {"command": "argument template with {input} {output} {mask} {prompt} {seed} {width} {height}",
                "timeout": "seconds before the program is stopped (default 600)"}
 
     def __init__(self, options: dict | None = None):
@@ -95,11 +119,17 @@ class _Command:
         if self.timeout <= 0:
             raise SpecError(f"timeout must be positive, got {self.timeout:g}")
 
-    def _run(self, image: np.ndarray, spec: EditSpec, folder: Path, output: Path) -> None:
+    def _run(self, image: np.ndarray, spec: EditSpec, folder: Path, output: Path,
+             mask: np.ndarray | None = None) -> None:
         source = write_image(folder / "input.png", image)
         values = {"input": str(source), "output": str(output), "prompt": spec.prompt, "seed": str(spec.seed),
                   "width": str(spec.camera.width), "height": str(spec.camera.height)}
-        run_command(command_arguments(self.options["command"], values), folder, self.timeout, output)
+        template = self.options["command"]
+        if "{mask}" in template:
+            if mask is None:
+                raise SpecError("{mask} is the editor's: the lifter's command has no mask to pass")
+            values["mask"] = str(write_image(folder / "mask.png", np.repeat(np.asarray(mask)[..., None], 3, 2)))
+        run_command(command_arguments(template, values), folder, self.timeout, output)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(command={self.options['command']!r}, timeout={self.timeout:g})"
@@ -108,11 +138,13 @@ class _Command:
 class CommandEditor(_Command):
     """Edit the reference image with an external program that writes ``{output}`` (PNG)."""
 
-    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh) -> np.ndarray:
+    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh,
+             mask: np.ndarray | None = None) -> np.ndarray:
         img = check_reference_image(image, spec)
         with tempfile.TemporaryDirectory(prefix="cm_edit_") as tmp:
             output = Path(tmp) / "output.png"
-            self._run(img, spec, Path(tmp), output)
+            mask = np.ones(img.shape[:2], np.float32) if mask is None else mask
+            self._run(img, spec, Path(tmp), output, mask)
             try:
                 edited = read_image(output)
             except InputError as exc:

@@ -57,7 +57,8 @@ class FluxKontextEditor:
             raise BackendError("this diffusers has no FluxKontextPipeline: pip install -U diffusers")
         self._pipe = None
 
-    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh) -> np.ndarray:
+    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh,
+             mask: np.ndarray | None = None) -> np.ndarray:
         img = check_reference_image(image, spec)
         if not spec.prompt.strip():
             raise SpecError("the flux_kontext editor needs a text prompt (\"prompt\" in the edit spec)")

@@ -57,7 +57,8 @@ class FileEditor:
         self.options = check_options(self.name, options or {}, self.OPTIONS)
         self.path = _path(self.options, "image", self.name, "edited.png")
 
-    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh) -> np.ndarray:
+    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh,
+             mask: np.ndarray | None = None) -> np.ndarray:
         return read_edited_image(self.path, spec.camera.width, spec.camera.height)
 
     def __repr__(self) -> str:

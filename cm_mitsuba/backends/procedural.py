@@ -373,6 +373,17 @@ def edit_focus(original: TexturedMesh, spec: EditSpec, params: dict) -> P.Surfac
     return None
 
 
+def _render_in_scene(spec: EditSpec, reference: TexturedMesh, spp: int) -> np.ndarray:
+    """The spec's scene, rendered with its object replaced by ``reference`` (linear RGB)."""
+    import tempfile
+
+    from ..scene import load_scene, render_scene, scene_object, write_reference_scene
+
+    with tempfile.TemporaryDirectory(prefix="cm_scene_") as tmp:
+        path = write_reference_scene(tmp, scene_object(spec.scene, spec.object, spec.scene_params), reference)
+        return render_scene(load_scene(path, spec.scene_params), spp)
+
+
 def _edit(original, region, reference_sdf: P.GridSDF, operation: str, at: P.SurfacePoint, part: P.Primitive,
           blend: float) -> P.ProceduralEdit:
     reference = reference_sdf.extract()
@@ -543,15 +554,19 @@ class ProceduralBackend:
         """Where the edit will sit, for framing a reference camera the spec leaves open."""
         return edit_focus(original, spec, edit_parameters(spec, self.options))
 
-    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh) -> np.ndarray:
+    def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh,
+             mask: np.ndarray | None = None) -> np.ndarray:
         check_reference_image(image, spec)
         result = self.result(spec, original)
         if result.image is None:
             from ..render import mitsuba_mesh, render_pbr, to_srgb
 
             spp = edit_parameters(spec, self.options)["spp"]
-            result.image = to_srgb(render_pbr(mitsuba_mesh(result.reference), reference_view(spec.camera),
-                                              spp=spp)["rgb"])
+            if spec.object:     # the edit as it looks in its scene: M_e in place of the object
+                result.image = to_srgb(_render_in_scene(spec, result.reference, spp))
+            else:
+                result.image = to_srgb(render_pbr(mitsuba_mesh(result.reference), reference_view(spec.camera),
+                                                  spp=spp)["rgb"])
         return result.image.copy()
 
     def lift(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh) -> TexturedMesh:

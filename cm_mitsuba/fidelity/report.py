@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..color import delta_e2000, lab_from_srgb
 from ..io import atomic_path, read_image, write_image, write_json
+from ..texture_seam import delta_e_map
 
 ROW_HEIGHT = 160
 #: The headline metrics: (record key path, label, which direction is worse)
@@ -35,10 +35,14 @@ HEADLINE = (
     ("geometry.removed_volume", "removed volume", "info"),
     ("texture.seam_de_median", "seam dE00 median", "high"),
     ("texture.seam_de_p95", "seam dE00 p95", "high"),
+    ("texture.seam_de_original_median", "same pixel pairs on M_o, median", "info"),
+    ("texture.seam_de_original_p95", "same pixel pairs on M_o, p95", "info"),
     ("texture.ring_gap", "ring L* gap", "abs"),
     ("texture.on_original_de_median", "dE00 to M_o where on M_o, median", "high"),
     ("texture.on_original_de_p95", "dE00 to M_o where on M_o, p95", "high"),
     ("texture.detail_kept", "detail kept", "low"),
+    ("texture.gltf_errors", "glTF validator errors", "high"),
+    ("texture.gltf_warnings", "glTF validator warnings", "high"),
     ("quality.niqe_before", "NIQE before", "info"),
     ("quality.niqe_after", "NIQE after", "high"),
     ("seconds_total", "wall-clock (s)", "high"),
@@ -61,14 +65,6 @@ def value(record: dict, key: str):
 # ----------------------------------------------------------------------------------------
 # Pictures
 # ----------------------------------------------------------------------------------------
-
-def delta_e_map(after: np.ndarray, before: np.ndarray, covered: np.ndarray, top: float = 10.0) -> np.ndarray:
-    """Per-pixel CIEDE2000 between two renders as a colour map (blue 0 -> red ``top``), white elsewhere."""
-    de = delta_e2000(lab_from_srgb(after), lab_from_srgb(before))
-    t = np.clip(de / top, 0.0, 1.0)
-    rgb = np.stack([np.clip(2 * t, 0, 1), 1 - np.abs(2 * t - 1), np.clip(1 - 2 * t, 0, 1)], axis=-1)
-    return np.where(covered[..., None], rgb, 1.0).astype(np.float32)
-
 
 def _panel(image: np.ndarray, caption: str, height: int) -> np.ndarray:
     from PIL import Image, ImageDraw

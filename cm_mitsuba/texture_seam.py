@@ -1,0 +1,119 @@
+"""The texture seam as it is seen: renders of a fused GLB next to the original, and what they show.
+
+The fused GLB is read back by glTF's rules (:func:`cm_mitsuba.io.load_glb_parts`) and rendered
+with Mitsuba from close-up views around the seam, under the same lights as the original M_o;
+a label pass says which pixels show the new material. From these:
+
+* :func:`seam_figures`: CIEDE2000 between adjacent pixels on either side of the preserved/new
+  boundary (same surface: their depths agree), the same pixel pairs on the original's
+  render, and the L* gap between rings just inside and just outside the new region;
+* :func:`delta_e_map`: a per-pixel CIEDE2000 map of the result against the original.
+
+The texture stage reports these for every edit, ``cm-mitsuba metrics`` for a GLB, and the
+fidelity suite for every case.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from .color import delta_e2000, lab_from_srgb, to_srgb
+from .mesh import vertex_normals
+from .objects import TexturedMesh
+
+
+def closeup_views(seam: np.ndarray, vertices: np.ndarray, faces: np.ndarray, views: int = 3, size: int = 256):
+    """Cameras around the seam, looking at it from outside along its mean normal."""
+    from .cameras import rig
+
+    normal = vertex_normals(vertices, faces)[cKDTree(vertices).query(seam)[1]].sum(axis=0)
+    normal = normal / max(np.linalg.norm(normal), 1e-12)
+    diag = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    around = vertices[cKDTree(seam).query(vertices)[0] < 0.12 * diag]
+    return rig(around if len(around) else seam, n_views=views, elevations=(55.0,), axis=tuple(normal),
+               resolution=size, fill=0.8)
+
+
+def render_closeups(parts: dict[str, TexturedMesh], original: TexturedMesh, views, spp: int = 32) -> list[dict]:
+    """Per view: sRGB renders of the result and of M_o, the new-region label, coverage and depth."""
+    from .render import mitsuba_mesh, render_mesh_pass, render_pbr
+
+    names = [n for n in ("preserved", "new") if n in parts]
+    offsets = np.cumsum([0] + [len(parts[n].vertices) for n in names])
+    v = np.vstack([parts[n].vertices for n in names])
+    f = np.vstack([parts[n].faces + o for n, o in zip(names, offsets)])
+    is_new = np.concatenate([np.full(len(parts[n].faces), float(n == "new")) for n in names])
+    meshes, before = [mitsuba_mesh(parts[n]) for n in names], mitsuba_mesh(original)
+    out = []
+    for view in views:
+        label = render_mesh_pass(v, f, view, face_mask=is_new, spp=1)
+        orig = render_mesh_pass(original.vertices, original.faces, view, spp=1)
+        out.append({"after": to_srgb(render_pbr(meshes, view, spp=spp)["rgb"]),
+                    "before": to_srgb(render_pbr(before, view, spp=spp)["rgb"]),
+                    "new": label["mask"][..., 0] > 0.5, "covered": label["coverage"][..., 0] > 0.5,
+                    "depth": label["depth"][..., 0], "covered_before": orig["coverage"][..., 0] > 0.5})
+    return out
+
+
+def seam_pixel_pairs(new: np.ndarray, covered: np.ndarray, depth: np.ndarray, tol: float = 0.01):
+    """Index pairs ((rows, cols), (rows, cols)) of 4-neighbour pixels on either side of the
+    new-region boundary, both on the surface and at (nearly) the same depth."""
+    pairs = []
+    for dy, dx in ((0, 1), (1, 0)):
+        a = (slice(0, new.shape[0] - dy), slice(0, new.shape[1] - dx))
+        b = (slice(dy, None), slice(dx, None))
+        ok = covered[a] & covered[b] & (new[a] != new[b]) & \
+            (np.abs(depth[a] - depth[b]) < tol * np.maximum(depth[a], 1e-12))
+        r, c = np.nonzero(ok)
+        pairs.append(((r, c), (r + dy, c + dx)))
+    rows_a = np.concatenate([p[0][0] for p in pairs])
+    cols_a = np.concatenate([p[0][1] for p in pairs])
+    rows_b = np.concatenate([p[1][0] for p in pairs])
+    cols_b = np.concatenate([p[1][1] for p in pairs])
+    return (rows_a, cols_a), (rows_b, cols_b)
+
+
+def ring_gap(image: np.ndarray, new: np.ndarray, covered: np.ndarray, width: int = 4) -> float:
+    """Mean rendered L* of the ring ``width`` px inside the new region minus that just outside it."""
+    inside = ndimage.distance_transform_edt(new)
+    outside = ndimage.distance_transform_edt(~new)
+    ring_in = covered & new & (inside >= 1) & (inside <= width)
+    ring_out = covered & ~new & (outside >= 1) & (outside <= width)
+    if ring_in.sum() < 10 or ring_out.sum() < 10:
+        return float("nan")
+    lightness = lab_from_srgb(image)[..., 0]
+    return float(lightness[ring_in].mean() - lightness[ring_out].mean())
+
+
+def seam_figures(renders: list[dict]) -> dict:
+    """Image-space seam figures over all close-up renders (see the module docstring)."""
+    de, de_orig, gaps = [], [], []
+    for r in renders:
+        (ra, ca), (rb, cb) = seam_pixel_pairs(r["new"], r["covered"], r["depth"])
+        if len(ra):
+            lab_after, lab_before = lab_from_srgb(r["after"]), lab_from_srgb(r["before"])
+            de.append(delta_e2000(lab_after[ra, ca], lab_after[rb, cb]))
+            both = r["covered_before"][ra, ca] & r["covered_before"][rb, cb]
+            de_orig.append(delta_e2000(lab_before[ra, ca][both], lab_before[rb, cb][both]))
+        gaps.append(ring_gap(r["after"], r["new"], r["covered"]))
+    de = np.concatenate(de) if de else np.zeros(0)
+    de_orig = np.concatenate(de_orig) if de_orig else np.zeros(0)
+    finite = [g for g in gaps if np.isfinite(g)]
+    nan = float("nan")
+    return {"seam_pixel_pairs": int(len(de)),
+            "seam_de_median": float(np.median(de)) if len(de) else nan,
+            "seam_de_p95": float(np.percentile(de, 95)) if len(de) else nan,
+            "seam_de_original_median": float(np.median(de_orig)) if len(de_orig) else nan,
+            "seam_de_original_p95": float(np.percentile(de_orig, 95)) if len(de_orig) else nan,
+            "ring_gap": max(finite, key=abs) if finite else nan}
+
+
+def delta_e_map(after: np.ndarray, before: np.ndarray, covered: np.ndarray, top: float = 10.0) -> np.ndarray:
+    """Per-pixel CIEDE2000 between two renders as a colour map (blue 0 -> red ``top``), white elsewhere."""
+    de = delta_e2000(lab_from_srgb(after), lab_from_srgb(before))
+    t = np.clip(de / top, 0.0, 1.0)
+    rgb = np.stack([np.clip(2 * t, 0, 1), 1 - np.abs(2 * t - 1), np.clip(1 - 2 * t, 0, 1)], axis=-1)
+    return np.where(covered[..., None], rgb, 1.0).astype(np.float32)
+
+
