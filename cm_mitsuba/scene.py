@@ -186,7 +186,6 @@ def _with_material(mesh: TexturedMesh, bsdf) -> TexturedMesh:
     """``mesh`` with the base colour (a texture or a constant as vertex colours), roughness and
     metallic of ``bsdf`` as the package's materials hold them (sRGB colours, glTF factors)."""
     params = mi.traverse(bsdf)
-    kind = type(bsdf).__name__.lower()
 
     def find(names):
         for name in names:
@@ -205,19 +204,33 @@ def _with_material(mesh: TexturedMesh, bsdf) -> TexturedMesh:
     else:
         rgb = _constant_rgb(params[key]) if key is not None else np.full(3, 0.5)
         colors = np.tile(to_srgb(rgb.astype(np.float32)), (len(mesh.vertices), 1))
+    kind = _material_kind(bsdf)
     key, name = find(_CHANNELS["roughness"])
-    roughness = _scalar(params[key]) if key is not None and not key.endswith(".data") else 0.5
-    if name in ("alpha", "alpha_u"):
-        roughness = float(np.sqrt(max(roughness, 0.0)))  # principled/glTF: alpha = roughness^2
+    if key is not None and not key.endswith(".data"):
+        roughness = _scalar(params[key])
+        if name in ("alpha", "alpha_u"):
+            roughness = float(np.sqrt(max(roughness, 0.0)))  # principled/glTF: alpha = roughness^2
+    else:   # a smooth lobe is glTF roughness ~0; a diffuse one is fully rough
+        roughness = {"diffuse": 1.0, "smooth": 0.05}.get(kind, 0.5)
     key, _ = find(_CHANNELS["metallic"])
     metallic = _scalar(params[key]) if key is not None and not key.endswith(".data") else \
-        (1.0 if "conductor" in kind else 0.0)
-    if "diffuse" in kind and "roughness" not in params.keys():
-        roughness = 1.0
+        (1.0 if "Conductor[" in str(bsdf) else 0.0)
     return TexturedMesh(mesh.vertices, mesh.faces, uv=mesh.uv if texture is not None else None,
                         uv_faces=mesh.uv_faces if texture is not None else None, texture=texture,
                         vertex_colors=colors, roughness=float(np.clip(roughness, 0, 1)),
                         metallic=float(np.clip(metallic, 0, 1)))
+
+
+def _material_kind(bsdf) -> str:
+    """'diffuse', 'smooth' (a smooth conductor, plastic or dielectric), or
+    'other' (principled and the rest), read from the plugin names in the BSDF's description
+    (wrappers such as twosided or bumpmap name the wrapped BSDF there too)."""
+    text = str(bsdf)
+    if re.search(r"\b(Smooth|Rough)Diffuse\[", text):
+        return "diffuse"
+    if re.search(r"\bSmooth(Conductor|Plastic|Dielectric)\[", text):
+        return "smooth"
+    return "other"
 
 
 def _bitmap_srgb(data) -> np.ndarray:

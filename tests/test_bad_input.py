@@ -95,6 +95,22 @@ def _missing_texture(tmp: Path) -> str:
     return _write(tmp, "m.obj", "mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
 
 
+def _scene(tmp: Path) -> str:
+    """A scene with a sphere, a ground rectangle and no mesh file: what the scene probes edit."""
+    return _write(tmp, "scene.xml", """<scene version="3.0.0">
+    <sensor type="perspective"><film type="hdrfilm"><integer name="width" value="32"/>
+        <integer name="height" value="32"/></film></sensor>
+    <shape type="sphere" id="ball"/>
+    <shape type="rectangle" id="ground"/>
+</scene>""")
+
+
+def _scene_spec(tmp: Path, **fields) -> str:
+    _scene(tmp)
+    data = {"scene": "scene.xml", **fields}
+    return _write(tmp, "edit.json", json.dumps(data))
+
+
 PROBES = [
     # render: files that cannot be meshes
     ("missing mesh", lambda t: ["render", str(t / "nope.obj")], "mesh file not found"),
@@ -151,6 +167,15 @@ PROBES = [
     ("spec mesh missing", lambda t: ["edit", _spec(t, mesh="nowhere.obj"), "--out", str(t / "out_missing")],
      "mesh file not found"),
     ("lifter mesh in out", _lifter_mesh_in_out, "would overwrite"),
+    # scene edits: the object must be a closed shape of the scene
+    ("scene object unknown", lambda t: ["edit", _scene_spec(t, object="teapot")],
+     "no shape with id 'teapot'; its shapes: ball, ground"),
+    ("scene object open", lambda t: ["edit", _scene_spec(t, object="ground")], "'ground' is a 'rectangle'"),
+    ("object without scene", lambda t: ["edit", _write(t, "e.json", json.dumps({"object": "ball"}))],
+     "give the scene file"),
+    ("scene missing", lambda t: ["edit", _write(t, "e.json", json.dumps({"object": "a", "scene": "no.xml"}))],
+     "scene file not found"),
+    ("scene render param", lambda t: ["render", _scene(t), "--param", "res"], "give NAME=VALUE"),
     # metrics
     ("metrics reference missing", lambda t: ["metrics", "builtin:cube", "--reference", str(t / "no.ply")],
      "not found|unsupported"),

@@ -174,3 +174,6 @@ def test_example_scenes_load_and_name_their_objects():
         obj = scene_object(spec.scene, spec.object, spec.scene_params)
         assert len(obj.mesh.faces) > 1000
         assert len(load_scene(spec.scene, spec.scene_params).shapes()) >= 3
+    # Bob's material in the first scene is a bitmap inside a two-sided diffuse BSDF
+    bob = scene_object(scenes / "spot_and_bob" / "scene.xml", "bob").mesh
+    assert bob.texture is not None and bob.texture.shape[2] == 3 and bob.roughness == 1.0
