@@ -39,7 +39,11 @@ def main(argv=None) -> dict:
     p.add_argument("--cases", nargs="+", default=None, metavar="NAME", help="run only these cases (e.g. spot-1)")
     p.add_argument("--remeasure", action="store_true",
                    help="do not run anything: measure the finished cases in OUT again from their files")
+    p.add_argument("--compare", type=Path, default=None, metavar="BEFORE",
+                   help="do not run anything: compare the suite in OUT with the one in BEFORE (same cases)")
     args = p.parse_args(argv)
+    if args.compare:
+        return compare_runs(args.compare / "cases", args.out / "cases")
     if args.remeasure:
         return remeasure(args.out / "cases", tuple(args.scorer))
 
@@ -84,6 +88,20 @@ def remeasure(folder: Path, scorers: tuple[str, ...]) -> dict:
     keep = {k: previous[k] for k in ("runner", "ran", "skipped", "seconds", "config", "suite") if k in previous}
     summary_path, _ = write_summary(folder, records, {**keep, "remeasured": True})
     return report(json.loads(summary_path.read_text()), time.perf_counter() - start, folder)
+
+
+def compare_runs(before: Path, after: Path) -> dict:
+    """Print the before/after table (Markdown) of two suite folders; last line: JSON."""
+    from cm_mitsuba.fidelity.report import compare, compare_table, load_records
+
+    comparison = compare(load_records(before), load_records(after))
+    print(compare_table(comparison))
+    result = {k: comparison[k] for k in ("status_before", "status_after")}
+    result["common_cases"] = len(comparison["common_cases"])
+    result["metrics"] = {k: {"before": m["before"]["median"], "after": m["after"]["median"]}
+                         for k, m in comparison["metrics"].items()}
+    print(json.dumps(result))
+    return result
 
 
 def report(summary: dict, wall: float, folder: Path) -> dict:

@@ -340,6 +340,9 @@ def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, g
             return vertices.copy(), faces.copy(), initial.copy(), frozen
         v, f, band = bind_band(vertices, faces, free, grid, target_edge, iterations, reference)
         radius *= 1.5
+    else:
+        if broken_faces(v, f, band).any():   # still broken after the last round: the Boolean's mesh
+            return vertices.copy(), faces.copy(), initial.copy(), int(initial.sum())
     return v, f, band, frozen
 
 
@@ -629,6 +632,7 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     attempts = []
     checks = 0.0
     plain = None
+    valid = []                  # (score, blend) of the attempts that passed, for when none is clean
     for changes in retry_settings(base, 1.0):
         blend = frame.from_unit(blend_geometry(unit_boolean, *unit_reference, replace(base, **changes)), boolean)
         t0 = time.perf_counter()
@@ -636,12 +640,19 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
         if not defects:
             if plain is None:
                 plain = seam_figures(boolean.vertices, boolean.faces, boolean, blend.regions.eps1, reference, (v_o, f_o))
-            defects = worse_than(seam_figures(blend.vertices, blend.faces, boolean, blend.regions.eps1, reference,
-                                              (v_o, f_o)), plain)
+            figures = seam_figures(blend.vertices, blend.faces, boolean, blend.regions.eps1, reference, (v_o, f_o))
+            defects = worse_than(figures, plain)
+            if not defects:
+                valid.append((seam_score(figures, plain), len(valid), blend))
         checks += time.perf_counter() - t0
-        attempts.append({"settings": frame.settings_from_unit(changes), "defects": defects})
-        if not defects or blend.interrupted:
+        attempts.append({"settings": frame.settings_from_unit(changes), "defects": defects,
+                         "refrozen": int(blend.refrozen)})
+        # A valid blend that had to give parts of the band back to the Boolean (refrozen) keeps
+        # the Boolean's crease there: try the safer settings too, and keep the best seam.
+        if (not defects and blend.refrozen == 0) or blend.interrupted:
             break
+    if valid and (defects or blend.refrozen):
+        blend, defects = min(valid, key=lambda item: item[:2])[2], []
     blend.attempts = attempts
     blend.timings.update(boolean=boolean_seconds, checks=checks)
     blend = blend.rejected_for(boolean, defects) if defects else blend
@@ -663,6 +674,12 @@ def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference
     return {"dihedral_seam_max": float(angles.degrees[near].max()) if near.any() else 0.0,
             "band_normal_p95": figures["normal_p95"], "band_normal_mean": figures["normal_mean"],
             "band_chamfer": figures["chamfer"]}
+
+
+def seam_score(fused: dict, plain: dict) -> float:
+    """One number to rank valid attempts by: the mean of the seam figures as shares of the Boolean's."""
+    shares = [fused[k] / plain[k] for k in fused if np.isfinite(fused[k]) and np.isfinite(plain[k]) and plain[k] > 0]
+    return float(np.mean(shares)) if shares else 0.0
 
 
 def worse_than(fused: dict, plain: dict, slack: float = 1.02) -> list[str]:

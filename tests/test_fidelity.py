@@ -221,3 +221,20 @@ def test_batch_cli_bad_input(tmp_path, capsys):
     assert main(["batch", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
     assert "not found" in capsys.readouterr().err
     assert value({"metrics": {"geometry": {"valid": True}}}, "geometry.valid") == 1.0
+
+
+def test_compare_judges_two_runs_on_the_cases_both_measured():
+    from cm_mitsuba.fidelity.report import compare, compare_table
+
+    def rec(name, status, p95=None):
+        return {"name": name, "status": status,
+                "metrics": {} if p95 is None else {"geometry": {"band_normal_p95": p95}}}
+
+    before = [rec("a", "ok", 20.0), rec("b", "ok", 40.0), rec("c", "timeout")]
+    after = [rec("a", "ok", 10.0), rec("b", "failed"), rec("c", "ok", 1.0)]
+    result = compare(before, after)
+    assert result["common_cases"] == ["a"]          # b failed after, c never measured before
+    assert result["status_before"] == {"ok": 2, "timeout": 1} and result["status_after"] == {"failed": 1, "ok": 2}
+    m = result["metrics"]["geometry.band_normal_p95"]
+    assert m["before"]["median"] == 20.0 and m["after"]["median"] == 10.0
+    assert "| band normal dev p95 (deg) | 20 | 10 |" in compare_table(result)

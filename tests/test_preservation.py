@@ -17,6 +17,7 @@ import pytest
 import trimesh
 
 import cm_mitsuba.boolean as boolean_module
+from cm_mitsuba.geometry_blend import BlendConfig
 from cm_mitsuba.boolean import (MeshDefectError, boolean_merge, clean_mesh, mesh_defects, new_defects,
                                 orient_outward, signed_volume)
 from cm_mitsuba.io import load_object
@@ -318,3 +319,54 @@ def test_invalid_blend_is_never_reported_as_success(tmp_path, capsys, monkeypatc
     assert np.array_equal(written.vertices, plain.vertices) and np.array_equal(written.faces, plain.faces)
     report = json.loads((out / "geometry.json").read_text())
     assert report["output"] == "boolean" and report["rejected"]
+
+
+def _small_case():
+    from cm_mitsuba import procedural
+
+    edit = procedural.builtin_case("sphere_cylinder_insert")
+    return edit.original, edit.region, edit.reference
+
+
+def test_blend_worse_than_the_boolean_is_refused(monkeypatch):
+    """The guard compares the seam with the plain Boolean's: worse on any figure → retried, then refused."""
+    from cm_mitsuba import geometry_blend
+
+    honest = geometry_blend.seam_figures
+    calls = []
+
+    def figures(vertices, faces, boolean, *args):
+        out = honest(vertices, faces, boolean, *args)
+        calls.append(len(vertices))
+        if len(vertices) != len(boolean.vertices) or not np.array_equal(vertices, boolean.vertices):
+            out = {**out, "band_normal_p95": 10.0 * out["band_normal_p95"] + 100.0}   # the blend made it worse
+        return out
+
+    monkeypatch.setattr(geometry_blend, "seam_figures", figures)
+    boolean, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
+                                                  BlendConfig(iterations=20, progress=False))
+    assert len(blend.attempts) == len(geometry_blend.retry_settings(BlendConfig(), 1.0))   # every setting tried
+    assert all("worse than the plain Boolean on band_normal_p95" in a["defects"][0] for a in blend.attempts)
+    assert blend.rejected and np.array_equal(blend.vertices, boolean.vertices)          # the Boolean is the output
+
+
+def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
+    """A valid blend whose band had to be refrozen is not the end: the next settings are tried and
+    the best valid seam is kept."""
+    from cm_mitsuba import geometry_blend
+
+    honest = geometry_blend.blend_geometry
+    runs = []
+
+    def first_refrozen(*args, **kwargs):
+        result = honest(*args, **kwargs)
+        runs.append(result)
+        if len(runs) == 1:
+            result.refrozen = 100
+        return result
+
+    monkeypatch.setattr(geometry_blend, "blend_geometry", first_refrozen)
+    _, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
+                                            BlendConfig(iterations=20, progress=False))
+    assert len(blend.attempts) >= 2 and blend.attempts[0]["refrozen"] == 100
+    assert not blend.rejected

@@ -120,6 +120,31 @@ def aggregate(records: list[dict]) -> dict:
     return out
 
 
+def compare(before: list[dict], after: list[dict]) -> dict:
+    """Two runs of the suite side by side: each one's status counts, and the headline metrics
+    (:func:`aggregate`) over the cases both runs measured, so a change is judged on equal terms."""
+    measured = lambda rs: {r["name"]: r for r in rs if r.get("status") in ("ok", "rejected")}  # noqa: E731
+    b, a = measured(before), measured(after)
+    common = sorted(set(b) & set(a))
+    count = lambda rs: {s: sum(r.get("status") == s for r in rs) for s in sorted({r.get("status") for r in rs})}  # noqa: E731
+    agg_b, agg_a = aggregate([b[n] for n in common]), aggregate([a[n] for n in common])
+    return {"common_cases": common, "status_before": count(before), "status_after": count(after),
+            "metrics": {k: {"label": agg_a[k]["label"], "before": agg_b[k], "after": agg_a[k]}
+                        for k in agg_a if k in agg_b}}
+
+
+def compare_table(comparison: dict) -> str:
+    """:func:`compare` as a Markdown table (median and worst case, before → after)."""
+    lines = [f"cases measured in both runs: {len(comparison['common_cases'])}; status before "
+             f"{comparison['status_before']}, after {comparison['status_after']}", "",
+             "| metric | median before | median after | worst before | worst after |", "|---|---|---|---|---|"]
+    for m in comparison["metrics"].values():
+        b, a = m["before"], m["after"]
+        lines.append(f"| {m['label']} | {b['median']:.4g} | {a['median']:.4g} | {b['worst']:.4g} ({b['worst_case']}) "
+                     f"| {a['worst']:.4g} ({a['worst_case']}) |")
+    return "\n".join(lines)
+
+
 def badness(record: dict) -> float:
     """A single number to sort cases by, worst first: failures, invalid output, then seam figures."""
     if record.get("status") not in ("ok", "rejected"):
