@@ -6,7 +6,9 @@ edit spec). That shape's triangle mesh in world space (Mitsuba has applied its `
 and its BSDF's base colour, roughness and metallic become M_o, as the package reads any
 mesh; the reference image is the scene's own render (its sensor, integrator, emitters and
 other objects, so occlusion and shadows are the author's), and the object's mask in it goes
-to the editor with it. :mod:`cm_mitsuba.scene_export` writes the edited scene back.
+to the editor with it. The XML helpers at the end (a scene's text with one shape element
+replaced, PLYs Mitsuba writes itself, principled BSDF elements) render an edited reference in
+its scene here and write ``scene_edited.xml`` in :mod:`cm_mitsuba.scene_export`.
 
 =====================  =====================================================================
 shape plugins          ``obj``, ``ply``, ``serialized`` and ``cube`` are triangle meshes;
@@ -24,6 +26,7 @@ from __future__ import annotations
 import os
 import re
 import xml.parsers.expat
+from xml.sax.saxutils import quoteattr
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -293,7 +296,7 @@ def scene_with(obj: SceneObject, shapes_xml: str, where: Path) -> str:
     head, tail = raw[:obj.element.start].decode(), raw[obj.element.end:].decode()
     tag_end = head.index(">", head.index("<scene")) + 1
     folder = os.path.relpath(obj.path.parent.resolve(), Path(where).resolve())
-    path = f'\n    <path value="{folder}"/>'
+    path = f"\n    <path value={quoteattr(folder)}/>"
     return head[:tag_end] + path + head[tag_end:] + shapes_xml + tail
 
 
@@ -342,6 +345,7 @@ def principled_xml(name: str, part: TexturedMesh, folder: Path) -> str:
 
 
 def shape_xml(shape_id: str, ply: str, body: str) -> str:
+    """A ``<shape type="ply">`` element for ``ASSETS/ply`` holding ``body`` (its BSDF elements)."""
     return (f'<shape type="ply" id="{shape_id}">\n        <string name="filename" value="{ASSETS}/{ply}"/>\n'
             f"{body}\n    </shape>")
 
