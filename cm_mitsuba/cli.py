@@ -109,6 +109,11 @@ def main(argv: list[str] | None = None) -> int:
         print("cm-mitsuba: interrupted; outputs written so far are kept", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # one line, unless --debug
+        from .errors import ctrl_c_count
+
+        if ctrl_c_count() >= 2:   # a second Ctrl-C, wrapped by the library it interrupted
+            print("cm-mitsuba: interrupted; outputs written so far are kept", file=sys.stderr)
+            return EXIT_INTERRUPTED
         if getattr(args, "debug", False):
             raise
         bad_input = isinstance(exc, (ValueError, TypeError, FileNotFoundError))

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from .boolean import (ORIGINAL, BooleanResult, MeshDefectError, boolean_merge, new_defects, refine_mesh,
                       self_intersecting_face_pairs)
 from .cameras import View, rig
-from .errors import InvalidResult
+from .errors import InvalidResult, ctrl_c_stops
 from .mesh import checked_arrays, vertex_normals
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
@@ -505,33 +505,37 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     bar = _progress(cfg)
     interrupted = False
     try:
-        for it in range(cfg.iterations):
-            k = it % len(views)
-            image = mi.render(scene, params, sensor=sensors[k], integrator=integrator, spp=1, seed=it)
-            n_hat, cov, depth = _sdf_channels(image)
-            n_p, weight, depth_t = tgt[k]
-            w = weight * cov * dr.select(dr.abs(dr.detach(depth) - depth_t) < depth_tol, 1.0, 0.0)
-            diff = n_hat - n_p
-            l_poisson = dr.sum(w * dr.sum(dr.square(diff), axis=-1)) / dr.maximum(dr.sum(w.array), 1.0)
-            grid.values = params["grid"]
-            l_smooth = laplacian_energy(grid.values, grid.shape, node_free) / voxel ** 2
-            l_eik = _band_eikonal(grid, node_free, it)
-            loss = l_poisson + cfg.smooth_weight * l_smooth + cfg.eikonal_weight * l_eik
-            dr.backward(loss)
-            # Adam normalises gradient magnitudes, so the fade-out must scale the *step*.
-            before = mi.TensorXf(dr.detach(opt["grid"].array), grid.shape)
-            opt.step()
-            opt["grid"] = mi.TensorXf(before.array + node_free * (opt["grid"].array - before.array), grid.shape)
-            params.update(opt)
-            value = float(loss.array[0])
-            losses.append(value)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{value:.4f}")
-            if (it + 1) % cfg.bind_every == 0 or it + 1 == cfg.iterations:
-                recent = float(np.mean(losses[-len(views):]))
-                if recent <= best_loss:
-                    best_loss, best_values = recent, np.array(params["grid"].array, np.float32).reshape(grid.shape)
+        with ctrl_c_stops() as stop:
+            for it in range(cfg.iterations):
+                if stop:
+                    interrupted = True
+                    break
+                k = it % len(views)
+                image = mi.render(scene, params, sensor=sensors[k], integrator=integrator, spp=1, seed=it)
+                n_hat, cov, depth = _sdf_channels(image)
+                n_p, weight, depth_t = tgt[k]
+                w = weight * cov * dr.select(dr.abs(dr.detach(depth) - depth_t) < depth_tol, 1.0, 0.0)
+                diff = n_hat - n_p
+                l_poisson = dr.sum(w * dr.sum(dr.square(diff), axis=-1)) / dr.maximum(dr.sum(w.array), 1.0)
+                grid.values = params["grid"]
+                l_smooth = laplacian_energy(grid.values, grid.shape, node_free) / voxel ** 2
+                l_eik = _band_eikonal(grid, node_free, it)
+                loss = l_poisson + cfg.smooth_weight * l_smooth + cfg.eikonal_weight * l_eik
+                dr.backward(loss)
+                # Adam normalises gradient magnitudes, so the fade-out must scale the *step*.
+                before = mi.TensorXf(dr.detach(opt["grid"].array), grid.shape)
+                opt.step()
+                opt["grid"] = mi.TensorXf(before.array + node_free * (opt["grid"].array - before.array), grid.shape)
+                params.update(opt)
+                value = float(loss.array[0])
+                losses.append(value)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{value:.4f}")
+                if (it + 1) % cfg.bind_every == 0 or it + 1 == cfg.iterations:
+                    recent = float(np.mean(losses[-len(views):]))
+                    if recent <= best_loss:
+                        best_loss, best_values = recent, np.array(params["grid"].array, np.float32).reshape(grid.shape)
     except KeyboardInterrupt:
         interrupted = True
     finally:

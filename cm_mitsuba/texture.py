@@ -53,7 +53,7 @@ import mitsuba as mi
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from .errors import BadInput
+from .errors import BadInput, ctrl_c_stops
 from .colorfield import GridField, HashGridField
 
 
@@ -390,46 +390,50 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
     bar = tqdm(range(cfg.iterations), disable=None if cfg.progress else True, desc="texture", leave=False)
     interrupted = False
     try:
-        for it in bar:
-            idx = _indices(rng.choice(n, b, replace=False) if b < n else np.arange(n))
-            p = _take(dev_p, idx)
-            w = dr.gather(mi.Float, dev_free, idx)
-            # One field evaluation per point group: slicing a joint drjit.nn output with
-            # gathers breaks its backward pass in Dr.Jit 1.5 ("dirty variable").
-            colors = [c + w * r for c, r in zip(_take(dev_c, idx), residual.eval(*p))]
-            terms = {}
-            if cfg.w_distribution > 0:
-                pidx = _indices(rng.choice(len(c_pr), min(cfg.pr_batch, len(c_pr)), replace=False))
-                terms["distribution"] = distribution_loss(_to_loss_space(colors, cfg.space), _take(pr_loss_space, pidx),
-                                                          cfg.sigma, cfg.kde_queries)
-            if cfg.theta_grad > 0:
-                g_new, g_ori = [], []
-                for k in range(k_dirs):
-                    t = _take(dev_frames[k], idx)
-                    plus = residual.eval(*[a + h_op * d for a, d in zip(p, t)])
-                    minus = residual.eval(*[a - h_op * d for a, d in zip(p, t)])
-                    g0 = _take(dev_g0[k], idx)
-                    g_ori += g0
-                    g_new += [g + w * (rp - rm) * inv_2h for g, rp, rm in zip(g0, plus, minus)]
-                terms["grad"] = gradient_loss(g_new, g_ori, gamma_op)
-            if use_boundary:
-                bidx = rng.choice(len(band), min(cfg.boundary_batch, len(band)), replace=False)
-                sel, bsel = _indices(band[bidx]), _indices(bidx)
-                w_band = dr.gather(mi.Float, dev_free, sel)
-                c_band = [c + w_band * r for c, r in zip(_take(dev_c, sel), residual.eval(*_take(dev_p, sel)))]
-                terms["boundary"] = boundary_loss(c_band, _take(dev_band_c, bsel), dr.gather(mi.Float, dev_band_w, bsel))
-            weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary}
-            total = sum(weights[k] * v for k, v in terms.items())
-            dr.backward(total)
-            opt.step()
-            residual.pull(opt)
+        with ctrl_c_stops() as stop:
+            for it in bar:
+                if stop:
+                    interrupted = True
+                    break
+                idx = _indices(rng.choice(n, b, replace=False) if b < n else np.arange(n))
+                p = _take(dev_p, idx)
+                w = dr.gather(mi.Float, dev_free, idx)
+                # One field evaluation per point group: slicing a joint drjit.nn output with
+                # gathers breaks its backward pass in Dr.Jit 1.5 ("dirty variable").
+                colors = [c + w * r for c, r in zip(_take(dev_c, idx), residual.eval(*p))]
+                terms = {}
+                if cfg.w_distribution > 0:
+                    pidx = _indices(rng.choice(len(c_pr), min(cfg.pr_batch, len(c_pr)), replace=False))
+                    terms["distribution"] = distribution_loss(_to_loss_space(colors, cfg.space), _take(pr_loss_space, pidx),
+                                                              cfg.sigma, cfg.kde_queries)
+                if cfg.theta_grad > 0:
+                    g_new, g_ori = [], []
+                    for k in range(k_dirs):
+                        t = _take(dev_frames[k], idx)
+                        plus = residual.eval(*[a + h_op * d for a, d in zip(p, t)])
+                        minus = residual.eval(*[a - h_op * d for a, d in zip(p, t)])
+                        g0 = _take(dev_g0[k], idx)
+                        g_ori += g0
+                        g_new += [g + w * (rp - rm) * inv_2h for g, rp, rm in zip(g0, plus, minus)]
+                    terms["grad"] = gradient_loss(g_new, g_ori, gamma_op)
+                if use_boundary:
+                    bidx = rng.choice(len(band), min(cfg.boundary_batch, len(band)), replace=False)
+                    sel, bsel = _indices(band[bidx]), _indices(bidx)
+                    w_band = dr.gather(mi.Float, dev_free, sel)
+                    c_band = [c + w_band * r for c, r in zip(_take(dev_c, sel), residual.eval(*_take(dev_p, sel)))]
+                    terms["boundary"] = boundary_loss(c_band, _take(dev_band_c, bsel), dr.gather(mi.Float, dev_band_w, bsel))
+                weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary}
+                total = sum(weights[k] * v for k, v in terms.items())
+                dr.backward(total)
+                opt.step()
+                residual.pull(opt)
 
-            if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-                history["iteration"].append(it)
-                history["total"].append(float(total[0]))
-                for key in ("distribution", "grad", "boundary"):
-                    history[key].append(float(terms[key][0]) if key in terms else 0.0)
-                bar.set_postfix(loss=f"{history['total'][-1]:.4g}")
+                if it % cfg.log_every == 0 or it == cfg.iterations - 1:
+                    history["iteration"].append(it)
+                    history["total"].append(float(total[0]))
+                    for key in ("distribution", "grad", "boundary"):
+                        history[key].append(float(terms[key][0]) if key in terms else 0.0)
+                    bar.set_postfix(loss=f"{history['total'][-1]:.4g}")
     except KeyboardInterrupt:       # keep what the field has learnt so far; the caller reports it
         interrupted = True
     finally:
