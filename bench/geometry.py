@@ -37,7 +37,9 @@ def main() -> None:
                                    BlendConfig(iterations=args.iterations, progress=False))
     total = time.perf_counter() - t0
     report = geometry_report(boolean, blend, edit.reference, edit.original)
-    per_it = blend.timings["loop"] / max(blend.iterations_run, 1)
+    # the loop time covers every optimised attempt; the band written may be a warm start (kept)
+    ran = lambda b: sum(a["iterations"] for a in b.attempts)  # noqa: E731
+    per_it = blend.timings["loop"] / max(ran(blend), 1)
     print(f"{args.iterations} iterations: {total:.1f} s total, {1e3 * per_it:.1f} ms/iteration "
           f"(setup {blend.timings['setup']:.1f} s), band {int(blend.band_mask.sum())} vertices")
 
@@ -48,13 +50,14 @@ def main() -> None:
                              BlendConfig(iterations=args.scale_iterations, bind_every=50, progress=False,
                                          target_edge=base_edge / factor))
         scaling[label] = {"band_vertices": int(b.band_mask.sum()),
-                          "seconds_per_iteration": b.timings["loop"] / max(b.iterations_run, 1)}
+                          "seconds_per_iteration": b.timings["loop"] / max(ran(b), 1)}
         print(f"band x{label}: {scaling[label]['band_vertices']} vertices, "
               f"{1e3 * scaling[label]['seconds_per_iteration']:.1f} ms/iteration")
 
     out = {
         "case": "sphere_cylinder_insert",
-        "iterations": blend.iterations_run,
+        "iterations": ran(blend),
+        "kept": next(a["settings"] for a in blend.attempts if a["kept"]),
         "seconds_total": total,
         "seconds_per_iteration": per_it,
         "seconds_setup": blend.timings["setup"],

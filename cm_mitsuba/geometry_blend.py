@@ -57,6 +57,7 @@ class BlendConfig:
     remesh_iterations: int = 4
     bind_every: int = 250             # keep the grid of the lowest recent loss, checked every so many steps
     settle: bool = True               # put the band back on M_t where M_e keeps its shape (see settle)
+    keep_coincident: bool = True      # M_o's faces that M_e lies on stay frozen (see coincident_original)
     seed: int = 0
     progress: bool = True
 
@@ -102,6 +103,7 @@ class BlendResult:
     frame: "UnitFrame | None" = None                     # grid and targets live in this frame (fuse_geometry)
     validated: bool = False                              # fuse_geometry checked the output (new_defects)
     attempts: list[dict] = field(default_factory=list)  # each try of fuse_geometry: settings changed, defects
+    warm: "BlendResult | None" = None                    # the warm start bound without optimising, a candidate
 
     def __repr__(self) -> str:
         return (f"BlendResult(vertices={len(self.vertices)}, faces={len(self.faces)}, "
@@ -203,6 +205,34 @@ def optimisation_vertices(boolean: BooleanResult, regions: IntersectionRegions) 
     new_surface[boolean.faces[boolean.face_source != ORIGINAL].ravel()] = True
     new_surface &= boolean.vertex_source != ORIGINAL
     return regions.t_opt | (new_surface & regions.t_in)
+
+
+def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.ndarray], among: np.ndarray,
+                        near_seam: float, tolerance: float = 0.002, rings: int = 1) -> np.ndarray:
+    """Vertices of ``among`` that the band can leave as they are: M_o's own vertices (all their
+    faces M_o's) farther than ``near_seam`` from V_in, on which the reference lies (within
+    ``tolerance`` x the diagonal), and so does every vertex within ``rings`` edges.
+
+    Re-made faces never reproduce M_o exactly (another tessellation of a curved surface differs in
+    normal by a share of its dihedral angles: 5-10 deg on a scan), so where M_e keeps M_o's shape
+    the band keeps M_o's faces; the ``rings`` margin leaves the remesher room where M_e departs.
+    """
+    vt, ft = boolean.vertices, boolean.faces
+    diag = float(np.linalg.norm(vt.max(0) - vt.min(0)))
+    candidate = among & (boolean.vertex_source == ORIGINAL)
+    candidate[ft[boolean.face_source != ORIGINAL].ravel()] = False
+    candidate[candidate] = cKDTree(boolean.seam_points).query(vt[candidate])[0] > near_seam
+    ok = ~among                                   # frozen anyway
+    idx = np.flatnonzero(candidate)
+    if len(idx):
+        ok[idx] = np.sqrt(igl.point_mesh_squared_distance(vt[idx], *reference)[0]) < tolerance * diag
+    ok[among & ~candidate] = False
+    edges = np.concatenate([ft[:, [0, 1]], ft[:, [1, 2]], ft[:, [2, 0]]])
+    for _ in range(rings):
+        bad = np.zeros(len(vt), bool)
+        bad[edges[~ok[edges[:, 1]], 0]] = True
+        ok &= ~bad
+    return ok & among
 
 
 def band_edge_length(vt, ft, regions: IntersectionRegions, ve, fe) -> float:
@@ -459,6 +489,8 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
         regions = intersection_regions(vt, ft, ve, fe, boolean.seam_points, eps0=_default_eps0(boolean, cfg),
                                        eps1=cfg.eps1)
     free = optimisation_vertices(boolean, regions)
+    if cfg.keep_coincident:
+        free &= ~coincident_original(boolean, (ve, fe), free, 0.3 * regions.eps1)
     if not free.any():
         raise ValueError("blend_geometry: the optimisation region M_t^opt is empty; increase eps1")
     free_faces = free[ft].all(axis=1)
@@ -480,10 +512,13 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
         grid.values = mi.TensorXf(((1 - w) * grid.to_numpy() + w * reference_grid.to_numpy()).astype(np.float32))
 
     # ---------------------------- Supervision ---------------------------------
-    axis = _mean_normal(vt, ft, free)
+    axis = _mean_normal(vt, ft, free_faces)
     views = rig(vt[free], n_views=cfg.views, elevations=cfg.elevations, axis=tuple(axis),
                 resolution=cfg.image_size, fill=0.8)
     targets = [view_targets((vt, ft), (ve, fe), free_faces, regions.t_in_faces, v) for v in views]
+    # a view that sees none of the band supervises nothing: its iterations go to the others
+    targets = [t for t in targets if t.weight.any()] or targets
+    views = [t.view for t in targets]
     sensors = [v.sensor(1) for v in views]
     tgt = [(mi.TensorXf(t.n_p), mi.TensorXf(t.weight.astype(np.float32)), mi.TensorXf(t.depth_t)) for t in targets]
 
@@ -500,6 +535,7 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     # The grid at the lowest recent loss is kept (checked every bind_every steps); the mesh is
     # bound to it once, at the end.
     best_loss, best_values = math.inf, grid.to_numpy()
+    initial = mi.TensorXf(best_values)
     loop_start = time.perf_counter()
     losses: list[float] = []
     bar = _progress(cfg)
@@ -518,7 +554,11 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
                 diff = n_hat - n_p
                 l_poisson = dr.sum(w * dr.sum(dr.square(diff), axis=-1)) / dr.maximum(dr.sum(w.array), 1.0)
                 grid.values = params["grid"]
-                l_smooth = laplacian_energy(grid.values, grid.shape, node_free) / voxel ** 2
+                # L_smooth on the change from the warm start, not on the field: the field's own
+                # Laplacian is large at the seam's fillet and along medial ridges, and smoothing it
+                # flattened the fillet and pulled the band off M_e (the loss started 40x above
+                # L_poisson). On the change it still damps noise and the node checkerboard.
+                l_smooth = laplacian_energy(grid.values - initial, grid.shape, node_free) / voxel ** 2
                 l_eik = _band_eikonal(grid, node_free, it)
                 loss = l_poisson + cfg.smooth_weight * l_smooth + cfg.eikonal_weight * l_eik
                 dr.backward(loss)
@@ -542,15 +582,22 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
         if bar is not None:
             bar.close()
     timings["loop"] = time.perf_counter() - loop_start
-    grid.values = mi.TensorXf(best_values)
-    bind_start = time.perf_counter()
     seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
-    v_out, f_out, band, frozen = bind_valid_band(vt, ft, free, grid, target_edge, cfg.remesh_iterations,
-                                                 reference=(ve, fe, seam) if cfg.settle else None)
-    timings["bind"] = time.perf_counter() - bind_start
-    result = BlendResult(v_out, f_out, band, regions, grid, targets, free, losses, len(losses),
-                         time.perf_counter() - start, interrupted, timings)
-    result.refrozen = frozen
+
+    def bound(values: np.ndarray, run: list[float], stopped: bool, spent: dict) -> BlendResult:
+        field_ = SDFGrid(values, grid.bbox_min, grid.bbox_max)
+        t0 = time.perf_counter()
+        v_out, f_out, band, frozen = bind_valid_band(vt, ft, free, field_, target_edge, cfg.remesh_iterations,
+                                                     reference=(ve, fe, seam) if cfg.settle else None)
+        result = BlendResult(v_out, f_out, band, regions, field_, targets, free, run, len(run),
+                             time.perf_counter() - start, stopped, {**spent, "bind": time.perf_counter() - t0})
+        result.refrozen = frozen
+        return result
+
+    result = bound(best_values, losses, interrupted, timings)
+    if cfg.warm_start and cfg.iterations > 0:
+        result.warm = bound(np.array(initial.array, np.float32).reshape(grid.shape), [], False,
+                            {"setup": timings["setup"], "loop": 0.0})
     return result
 
 
@@ -566,10 +613,14 @@ def _band_eikonal(grid: SDFGrid, node_free: mi.Float, it: int) -> mi.Float:
     return dr.sum(node_free * dr.square(g - 1.0)) / dr.maximum(dr.sum(node_free), 1.0)
 
 
-def _mean_normal(vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    n = vertex_normals(vertices, faces)[mask].sum(axis=0)
+def _mean_normal(vertices: np.ndarray, faces: np.ndarray, face_mask: np.ndarray) -> np.ndarray:
+    """Unit vector area of the faces ``face_mask``: it depends only on the patch's boundary loop,
+    not on how densely its parts are meshed. (A per-vertex mean is dominated by the refined
+    faces at the seam, which face *down* under a protruding part: it put the cameras inside.)"""
+    tri = vertices[faces[face_mask]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(axis=0)
     norm = np.linalg.norm(n)
-    return n / norm if norm > 1e-9 else np.array([0.0, 1.0, 0.0])
+    return n / norm if norm > 1e-12 else np.array([0.0, 1.0, 0.0])
 
 
 def _progress(cfg: BlendConfig):
@@ -600,10 +651,13 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
 
     Fails closed: a blended mesh with new defects (:func:`~cm_mitsuba.boolean.new_defects`),
     or whose seam is worse than the plain Boolean's (:func:`seam_figures`, :func:`worse_than`),
-    is made again with safer settings (:func:`retry_settings`); if every try fails, the
-    Boolean's mesh takes its place and ``BlendResult.rejected`` says why (callers write the
-    outputs and then report the failure); ``BlendResult.attempts`` lists the tries. If the
-    Boolean itself is invalid, raises :class:`~cm_mitsuba.errors.InvalidResult`.
+    is made again with safer settings (:func:`retry_settings`). Each setting's warm start bound
+    without optimising is a candidate too (``BlendResult.warm``), and of the valid tries the one
+    with the best seam (:func:`seam_score`) is kept: the optimisation never ships a band worse
+    than its own starting point. If every try fails, the Boolean's mesh takes its place and
+    ``BlendResult.rejected`` says why (callers write the outputs and then report the failure);
+    ``BlendResult.attempts`` lists the tries (``kept`` marks the one used). If the Boolean
+    itself is invalid, raises :class:`~cm_mitsuba.errors.InvalidResult`.
     """
     # before measuring it: empty or NaN meshes get a clear error (defects are judged by the Boolean)
     start = time.perf_counter()
@@ -636,29 +690,49 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     attempts = []
     checks = 0.0
     plain = None
-    valid = []                  # (score, blend) of the attempts that passed, for when none is clean
+    valid = []                  # (score, order, blend) of the attempts that passed
+    interrupted = False
+    spent: dict = {}            # time of all the attempts, not only the kept one's
+    losses: list[float] = []    # the last optimisation's, shown even when its warm start is kept
     for changes in retry_settings(base, 1.0):
-        blend = frame.from_unit(blend_geometry(unit_boolean, *unit_reference, replace(base, **changes)), boolean)
-        t0 = time.perf_counter()
-        defects = new_defects(blend.vertices, blend.faces, v_o, f_o)
-        if not defects:
-            if plain is None:
-                plain = seam_figures(boolean.vertices, boolean.faces, boolean, blend.regions.eps1, reference, (v_o, f_o))
-            figures = seam_figures(blend.vertices, blend.faces, boolean, blend.regions.eps1, reference, (v_o, f_o))
-            defects = worse_than(figures, plain)
+        optimised = blend_geometry(unit_boolean, *unit_reference, replace(base, **changes))
+        # The warm start is only a candidate; a valid optimised blend that had to give parts of
+        # the band back to the Boolean (refrozen) keeps the Boolean's crease there: the safer
+        # settings are tried too. Of all valid candidates the best seam is kept, so the
+        # optimisation never ships a band worse than the one it started from.
+        for blend, settings in ((optimised.warm, {**changes, "iterations": 0}), (optimised, changes)):
+            if blend is None:
+                continue
+            blend = frame.from_unit(replace(blend, warm=None), boolean)
+            t0 = time.perf_counter()
+            defects = new_defects(blend.vertices, blend.faces, v_o, f_o)
             if not defects:
-                valid.append((seam_score(figures, plain), len(valid), blend))
-        checks += time.perf_counter() - t0
-        attempts.append({"settings": frame.settings_from_unit(changes), "defects": defects,
-                         "refrozen": int(blend.refrozen)})
-        # A valid blend that had to give parts of the band back to the Boolean (refrozen) keeps
-        # the Boolean's crease there: try the safer settings too, and keep the best seam.
-        if (not defects and blend.refrozen == 0) or blend.interrupted:
+                if plain is None:
+                    plain = seam_figures(boolean.vertices, boolean.faces, boolean, blend.regions.eps1, reference,
+                                         (v_o, f_o))
+                figures = seam_figures(blend.vertices, blend.faces, boolean, blend.regions.eps1, reference, (v_o, f_o))
+                defects = worse_than(figures, plain)
+                if not defects:
+                    valid.append((seam_score(figures, plain), len(attempts), blend))
+            checks += time.perf_counter() - t0
+            attempts.append({"settings": frame.settings_from_unit(settings), "defects": defects,
+                             "refrozen": int(blend.refrozen), "iterations": blend.iterations_run, "kept": False})
+            if not defects:
+                attempts[-1]["score"] = valid[-1][0]
+        interrupted |= blend.interrupted
+        losses = blend.losses or losses
+        spent = {k: spent.get(k, 0.0) + blend.timings.get(k, 0.0) for k in ("setup", "loop", "bind")}
+        if optimised.warm is not None:
+            spent["bind"] += optimised.warm.timings["bind"]
+        if (not defects and blend.refrozen == 0) or interrupted:
             break
-    if valid and (defects or blend.refrozen):
-        blend, defects = min(valid, key=lambda item: item[:2])[2], []
+    if valid:
+        _, kept, blend = min(valid, key=lambda item: item[:2])
+        attempts[kept]["kept"], defects = True, []
+        blend = replace(blend, losses=blend.losses or losses)
+    blend.interrupted = interrupted
     blend.attempts = attempts
-    blend.timings.update(boolean=boolean_seconds, checks=checks)
+    blend.timings = {**blend.timings, **spent, "boolean": boolean_seconds, "checks": checks}
     blend = blend.rejected_for(boolean, defects) if defects else blend
     blend.validated = True
     return boolean, blend
@@ -674,7 +748,7 @@ def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference
     near = cKDTree(boolean.seam_points).query(vertices[angles.edges].mean(axis=1))[0] < 0.02 * diag
     ref = (np.asarray(reference[0], np.float64), np.asarray(reference[1], np.int64))
     figures = band_figures(vertices, faces, band_faces(vertices, faces, boolean.seam_points, eps1),
-                           (*ref, vertex_normals(*ref)), (*original, vertex_normals(*original)), samples=6000)
+                           (*ref, vertex_normals(*ref)), original, samples=6000)
     return {"dihedral_seam_max": float(angles.degrees[near].max()) if near.any() else 0.0,
             "band_normal_p95": figures["normal_p95"], "band_normal_mean": figures["normal_mean"],
             "band_chamfer": figures["chamfer"]}
@@ -733,8 +807,8 @@ class UnitFrame:
 
 
 def retry_settings(config: BlendConfig, diagonal: float) -> list[dict]:
-    """The settings :func:`fuse_geometry` tries in turn: as given, then safer ones (a finer grid
-    and smaller steps; then a narrower band, smaller steps and more remeshing)."""
+    """The settings :func:`fuse_geometry` optimises with in turn: as given, then safer ones (a finer
+    grid and smaller steps; then a narrower band, smaller steps and more remeshing)."""
     eps1 = config.eps1 if config.eps1 is not None else EPS1_FRACTION * diagonal
     return [{},
             {"grid_resolution": min(128, int(round(1.5 * config.grid_resolution))),

@@ -52,10 +52,21 @@ def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple
                 int(len(self_intersecting_face_pairs(v, f, among=match < 0)))
     return {"fused": fused, "boolean": plain, "output": "boolean" if blend.rejected else "blend",
             "rejected": blend.rejected, "attempts": blend.attempts, "refrozen": blend.refrozen,
-            "notes": list(boolean.notes),
+            "notes": list(boolean.notes) + _kept_note(blend.attempts),
             "iterations": blend.iterations_run,
             "seconds": blend.seconds, "interrupted": blend.interrupted, "timings": blend.timings,
             "eps0": blend.regions.eps0, "eps1": blend.regions.eps1}
+
+
+def _kept_note(attempts: list[dict]) -> list[str]:
+    """Say so when the band written is a warm start that beat the optimised bands."""
+    kept = [a for a in attempts if a.get("kept")]
+    if not kept or kept[0]["settings"].get("iterations") != 0:
+        return []
+    others = [a["score"] for a in attempts if "score" in a and not a["kept"] and a["settings"].get("iterations") != 0]
+    beaten = f" (seam score {kept[0]['score']:.3g} against the optimised band's {min(others):.3g})" if others else ""
+    return ["the warm start (M_e's field faded into M_t's), bound without optimising, made the better seam"
+            f"{beaten} and was kept; loss_curve.png shows the optimisation it beat"]
 
 
 def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendResult,

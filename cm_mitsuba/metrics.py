@@ -149,8 +149,10 @@ def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: i
     reference's interpolated vertex normal at the closest point; ``chamfer``: mean distance to
     the reference's surface (x the original's diagonal); ``coincident_mean``: where the
     reference's closest point lies on the original (``COINCIDENT``), degrees between the
-    band's normal and the original's there. ``reference`` and ``original`` are
-    ``(vertices, faces, vertex normals)``.
+    band's normal and the normal of the original's face there: the band should reproduce those
+    faces, and a verbatim copy scores 0 (against interpolated vertex normals it scored the
+    original's own faceting, 1.7 deg on the built-in cube). ``reference`` is
+    ``(vertices, faces, vertex normals)``, ``original`` ``(vertices, faces)``.
     """
     from .mesh import face_normals, sample_surface
 
@@ -158,17 +160,16 @@ def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: i
     if not band.any():
         return {"normal_p95": nan, "normal_mean": nan, "chamfer": nan, "coincident_mean": nan}
     ref_v, ref_f, ref_n = reference
-    o_v, o_f, o_n = original
+    o_v, o_f = original
     diag = _diagonal(o_v)
     fb = f[band]
     s = sample_surface(v, fb, samples, seed)
     n = face_normals(v, fb)[s.faces]
     dist, face, bary, on_ref = closest_points(s.points, ref_v, ref_f)
     dev = _angles(n, np.einsum("nk,nkd->nd", bary, ref_n[ref_f[face]]))
-    d_eo, face_o, bary_o, _ = closest_points(on_ref, o_v, o_f)
+    d_eo, face_o, _, _ = closest_points(on_ref, o_v, o_f)
     same = d_eo < COINCIDENT * diag
-    coincident = _angles(n[same], np.einsum("nk,nkd->nd", bary_o[same], o_n[o_f[face_o[same]]])).mean() \
-        if same.sum() >= 20 else nan
+    coincident = _angles(n[same], face_normals(o_v, o_f)[face_o[same]]).mean() if same.sum() >= 20 else nan
     return {"normal_p95": float(np.percentile(dev, 95)), "normal_mean": float(dev.mean()),
             "chamfer": float(dist.mean() / diag), "coincident_mean": float(coincident)}
 

@@ -109,3 +109,19 @@ def test_seam_metrics_on_a_boolean_result():
     assert m["chamfer"] < 1e-12 and m["watertight"] and m["positive_volume"]
     with pytest.raises(ValueError, match="selects no vertex"):
         seam_metrics(r.vertices, r.faces, np.zeros(len(r.vertices), bool), ref.vertices, ref.faces)
+
+
+def test_band_figures_score_a_verbatim_copy_of_the_original_zero_where_it_coincides():
+    """Where the reference lies on M_o the band is judged against M_o's faces: a verbatim copy
+    scores 0 however coarse M_o is (not M_o's own faceting), a tilted copy does not."""
+    from cm_mitsuba.metrics import band_figures
+
+    coarse = trimesh.creation.icosphere(subdivisions=1)         # 80 faces: strongly faceted
+    v, f = np.asarray(coarse.vertices), np.asarray(coarse.faces)
+    band = np.ones(len(f), bool)
+    reference = (v, f, vertex_normals(v, f))
+    copy = band_figures(v, f, band, reference, (v, f), samples=4000)
+    assert copy["coincident_mean"] == pytest.approx(0.0, abs=1e-6)
+    assert copy["normal_mean"] > 5.0            # the reference's interpolated normals still see the facets
+    moved = v + 0.03 * np.sin(7 * v[:, [1, 2, 0]])
+    assert band_figures(moved, f, band, reference, (v, f), samples=4000)["coincident_mean"] > 1.0

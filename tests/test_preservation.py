@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 import subprocess
 import sys
 from pathlib import Path
@@ -304,8 +305,9 @@ def test_invalid_blend_is_never_reported_as_success(tmp_path, capsys, monkeypatc
 
     def broken(*args, **kwargs):
         result = honest(*args, **kwargs)
-        band_face = np.flatnonzero(result.band_mask[result.faces].all(axis=1))[0]
-        result.faces = np.delete(result.faces, band_face, axis=0)        # a hole in the band
+        for candidate in (result, result.warm):                           # the warm start too
+            band_face = np.flatnonzero(candidate.band_mask[candidate.faces].all(axis=1))[0]
+            candidate.faces = np.delete(candidate.faces, band_face, axis=0)   # a hole in the band
         return result
 
     monkeypatch.setattr(geometry_blend, "blend_geometry", broken)
@@ -345,7 +347,9 @@ def test_blend_worse_than_the_boolean_is_refused(monkeypatch):
     monkeypatch.setattr(geometry_blend, "seam_figures", figures)
     boolean, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
                                                   BlendConfig(iterations=20, progress=False))
-    assert len(blend.attempts) == len(geometry_blend.retry_settings(BlendConfig(), 1.0))   # every setting tried
+    # every setting tried, each as its warm start bound as it is and as optimised
+    assert len(blend.attempts) == 2 * len(geometry_blend.retry_settings(BlendConfig(), 1.0))
+    assert blend.attempts[0]["settings"] == {"iterations": 0} and not any(a["kept"] for a in blend.attempts)
     assert all("worse than the plain Boolean on band_normal_p95" in a["defects"][0] for a in blend.attempts)
     assert blend.rejected and np.array_equal(blend.vertices, boolean.vertices)          # the Boolean is the output
 
@@ -358,15 +362,38 @@ def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
     honest = geometry_blend.blend_geometry
     runs = []
 
-    def first_refrozen(*args, **kwargs):
-        result = honest(*args, **kwargs)
+    def first_refrozen(boolean, v, f, config, *args, **kwargs):
+        result = honest(boolean, v, f, config, *args, **kwargs)
         runs.append(result)
-        if len(runs) == 1:
+        if len(runs) == 1:                     # the first optimised band, not its warm start
             result.refrozen = 100
         return result
 
     monkeypatch.setattr(geometry_blend, "blend_geometry", first_refrozen)
     _, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
                                             BlendConfig(iterations=20, progress=False))
-    assert len(blend.attempts) >= 2 and blend.attempts[0]["refrozen"] == 100
+    assert len(blend.attempts) >= 3 and blend.attempts[1]["refrozen"] == 100
+    assert sum(a["kept"] for a in blend.attempts) == 1
     assert not blend.rejected
+
+
+def test_an_optimisation_that_made_the_band_worse_keeps_the_warm_start(monkeypatch):
+    """The warm start bound as it is competes with the optimised bands: when optimising moved the
+    band off the reference, the warm start's band is what is written."""
+    from cm_mitsuba import geometry_blend
+
+    honest = geometry_blend.blend_geometry
+    warm = []
+
+    def drifting(boolean, v, f, config, *args, **kwargs):
+        result = honest(boolean, v, f, config, *args, **kwargs)
+        warm.append(result.warm.vertices.copy())
+        moved = result.vertices.copy()          # push the optimised band off the reference
+        moved[result.band_mask] += 0.004 * np.array([1.0, 0.3, -0.2])
+        return replace(result, vertices=moved)
+
+    monkeypatch.setattr(geometry_blend, "blend_geometry", drifting)
+    _, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
+                                            BlendConfig(iterations=20, progress=False))
+    assert blend.attempts[0]["settings"] == {"iterations": 0} and blend.attempts[0]["kept"]
+    assert not blend.rejected and np.allclose(blend.frame.to_unit(blend.vertices), warm[0], atol=1e-9)

@@ -21,10 +21,14 @@ Geometry (all lengths relative to M_o's bounding-box diagonal):
   same on the Boolean's band.
 * ``band_chamfer``: mean distance from the band to M_e's surface; ``band_chamfer_ratio``
   divides it by the Boolean's.
+* ``reference_ring_deviation`` (degrees): M_o's faces in the band's outer fifth (0.8-1 eps1 from
+  V_in, where the result must be M_o) against M_e's normals: how far the reference itself is
+  from M_o where it should coincide with it, a floor under the band figures.
 * ``dihedral_seam_max``: largest dihedral angle of the result within 2% of V_in, next to
   ``reference_dihedral_seam_max``, M_e's own there, and the Boolean's.
 * ``coincident_deviation_mean``: where M_e coincides with M_o inside the band (within 0.2%),
-  the mean angle between the result's normals and M_o's (the band must not damage it).
+  the mean angle between the result's face normals and those of M_o's faces there (the band
+  must not damage it; a verbatim copy scores 0).
 * ``removed_volume``: share of M_o's volume the edit removed (deletions remove a part).
 
 Texture (close-up renders of the GLB and of M_o under the same lights, from ``views`` views
@@ -113,13 +117,19 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
     out["far_faces"] = int(far.sum())
     out["verbatim_far"] = float(np.isin(np.flatnonzero(far), match).mean()) if far.any() else 1.0
 
-    orig = (v_o, f_o, vertex_normals(v_o, f_o))
+    orig = (v_o, f_o)
     for name, mesh in (("", fused), ("boolean_", boolean)):
         band = band_faces(mesh.vertices, mesh.faces, seam, eps1)
         figures = band_figures(mesh.vertices, mesh.faces, band, (ref_v, ref_f, ref_n), orig, samples, seed)
         out.update({f"{name}band_{k}" if k != "coincident_mean" else f"{name}coincident_deviation_mean": val
                     for k, val in figures.items()})
     out["band_chamfer_ratio"] = out["band_chamfer"] / max(out["boolean_band_chamfer"], 1e-12)
+    # Where the band meets the frozen surface (its outer fifth) the result must be M_o; a reference
+    # that does not lie on M_o there (a coarse re-meshing of thin parts) sets a floor under every
+    # band figure that no blend can go below: measured, so cases can be judged with it in view.
+    ring = band_faces(v_o, f_o, seam, eps1) & ~band_faces(v_o, f_o, seam, 0.8 * eps1)
+    out["reference_ring_deviation"] = band_figures(v_o, f_o, ring, (ref_v, ref_f, ref_n), orig,
+                                                   samples // 4, seed)["normal_mean"]
 
     tree = cKDTree(seam)
     for name, (v, f) in (("", (fused.vertices, fused.faces)), ("boolean_", (boolean.vertices, boolean.faces)),
