@@ -696,10 +696,11 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     losses: list[float] = []    # the last optimisation's, shown even when its warm start is kept
     for changes in retry_settings(base, 1.0):
         optimised = blend_geometry(unit_boolean, *unit_reference, replace(base, **changes))
-        # The warm start is only a candidate; a valid optimised blend that had to give parts of
-        # the band back to the Boolean (refrozen) keeps the Boolean's crease there: the safer
-        # settings are tried too. Of all valid candidates the best seam is kept, so the
-        # optimisation never ships a band worse than the one it started from.
+        # Of all valid candidates the best seam is kept, so the optimisation never ships a band
+        # worse than the one it started from. A setting whose valid candidates all had to give
+        # parts of the band back to the Boolean (refrozen) keeps the Boolean's crease there:
+        # then the safer settings are tried too.
+        clean = False
         for blend, settings in ((optimised.warm, {**changes, "iterations": 0}), (optimised, changes)):
             if blend is None:
                 continue
@@ -719,12 +720,13 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
                              "refrozen": int(blend.refrozen), "iterations": blend.iterations_run, "kept": False})
             if not defects:
                 attempts[-1]["score"] = valid[-1][0]
+                clean |= blend.refrozen == 0
         interrupted |= blend.interrupted
         losses = blend.losses or losses
         spent = {k: spent.get(k, 0.0) + blend.timings.get(k, 0.0) for k in ("setup", "loop", "bind")}
         if optimised.warm is not None:
             spent["bind"] += optimised.warm.timings["bind"]
-        if (not defects and blend.refrozen == 0) or interrupted:
+        if clean or interrupted:
             break
     if valid:
         _, kept, blend = min(valid, key=lambda item: item[:2])

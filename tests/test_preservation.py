@@ -365,14 +365,14 @@ def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
     def first_refrozen(boolean, v, f, config, *args, **kwargs):
         result = honest(boolean, v, f, config, *args, **kwargs)
         runs.append(result)
-        if len(runs) == 1:                     # the first optimised band, not its warm start
-            result.refrozen = 100
+        if len(runs) == 1:                     # the first setting: its optimised band and its warm start
+            result.refrozen = result.warm.refrozen = 100
         return result
 
     monkeypatch.setattr(geometry_blend, "blend_geometry", first_refrozen)
     _, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
                                             BlendConfig(iterations=20, progress=False))
-    assert len(blend.attempts) >= 3 and blend.attempts[1]["refrozen"] == 100
+    assert len(blend.attempts) >= 3 and blend.attempts[0]["refrozen"] == blend.attempts[1]["refrozen"] == 100
     assert sum(a["kept"] for a in blend.attempts) == 1
     assert not blend.rejected
 
