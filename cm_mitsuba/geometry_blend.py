@@ -32,7 +32,7 @@ from .mesh import checked_arrays, vertex_normals
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .render import render_mesh_pass
-from .remesh import edge_lengths, project_to_sdf, remesh_band
+from .remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
 from .sdfgrid import SDFGrid
 from .plugins.sdf_normal import integrator_dict
 
@@ -207,8 +207,14 @@ def optimisation_vertices(boolean: BooleanResult, regions: IntersectionRegions) 
     return regions.t_opt | (new_surface & regions.t_in)
 
 
+#: Where the reference lies within this (x the Boolean's diagonal) of the Boolean's surface it
+#: keeps that shape, and the band is put back on the Boolean's surface there (see settle,
+#: coincident_original).
+COINCIDENT = 0.002
+
+
 def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.ndarray], among: np.ndarray,
-                        near_seam: float, tolerance: float = 0.002, rings: int = 1) -> np.ndarray:
+                        near_seam: float, tolerance: float = COINCIDENT, rings: int = 1) -> np.ndarray:
     """Vertices of ``among`` that the band can leave as they are: M_o's own vertices (all their
     faces M_o's) farther than ``near_seam`` from V_in, on which the reference lies (within
     ``tolerance`` x the diagonal), and so does every vertex within ``rings`` edges.
@@ -227,10 +233,11 @@ def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.
     if len(idx):
         ok[idx] = np.sqrt(igl.point_mesh_squared_distance(vt[idx], *reference)[0]) < tolerance * diag
     ok[among & ~candidate] = False
-    edges = np.concatenate([ft[:, [0, 1]], ft[:, [1, 2]], ft[:, [2, 0]]])
+    a, b = unique_edges(ft).T
     for _ in range(rings):
         bad = np.zeros(len(vt), bool)
-        bad[edges[~ok[edges[:, 1]], 0]] = True
+        bad[a[~ok[b]]] = True
+        bad[b[~ok[a]]] = True
         ok &= ~bad
     return ok & among
 
@@ -278,10 +285,6 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
 
 
 # --------------------------------------------------------------- the binding
-
-#: Where the reference lies within this (x the Boolean's diagonal) of the Boolean's surface it
-#: keeps that shape, and the band is put back on the Boolean's surface there (see settle).
-COINCIDENT = 0.002
 
 
 def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, grid: SDFGrid,
