@@ -32,14 +32,14 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .errors import BadInput
-from .mesh import position_ids, verbatim_faces, vertex_normals
+from .mesh import position_ids, unique_rows, verbatim_faces, vertex_normals
 
 __all__ = [
     "ORIGINAL", "REGION", "CUT", "CREATED", "OPERATIONS",
     "MeshDefectError", "BooleanMergeError", "BooleanResult",
     "clean_mesh", "self_intersecting_face_pairs", "signed_volume", "mesh_defects", "validate_mesh",
-    "new_defects", "orient_outward", "faces_near", "near_faces", "original_defects", "boolean_proxy",
-    "boolean_merge", "refine_mesh",
+    "validate_operand", "new_defects", "orient_outward", "faces_near", "near_faces", "original_defects",
+    "boolean_proxy", "boolean_merge", "refine_mesh",
 ]
 
 #: ``face_source`` / ``vertex_source`` codes. REGION is the inserted / subtracted
@@ -94,7 +94,7 @@ def _clean(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     """:func:`clean_mesh` plus, per kept vertex, the index of its first copy in ``v``."""
     # Texture seams split one position into several vertices; weld exact duplicates,
     # keeping the order of first appearance so indices stay recognisable.
-    _, first, inverse = np.unique(v, axis=0, return_index=True, return_inverse=True)
+    _, first, inverse = unique_rows(v, return_index=True, return_inverse=True)
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
@@ -151,8 +151,11 @@ def _triangle_pairs_intersect(a: np.ndarray, b: np.ndarray, tol: float) -> np.nd
     return ~separated.any(axis=1)
 
 
-def _range_pairs(first: np.ndarray, end: np.ndarray, max_pairs: int = 2_000_000):
-    """Chunks ``(i, j)`` of every pair with ``first[i] <= j < end[i]``, at most ~``max_pairs`` a chunk."""
+def _range_pairs(first: np.ndarray, end: np.ndarray, max_pairs: int = 250_000):
+    """Chunks ``(i, j)`` of every pair with ``first[i] <= j < end[i]``, at most ~``max_pairs`` a chunk.
+
+    (The separating-axis test holds ~1 kB of temporaries per pair: bigger chunks spend more
+    on fresh memory than they save in calls, 2x on the first search of a 100k-face mesh.)"""
     counts = np.maximum(end - first, 0)
     cum = np.cumsum(counts)
     start, n = 0, len(counts)
@@ -250,7 +253,7 @@ def self_intersecting_face_pairs(vertices: np.ndarray, faces: np.ndarray,
         hit = _triangle_pairs_intersect(tri[i], tri[j], tol)
         found.append(np.stack([i[hit], j[hit]], axis=1))
     pairs = np.concatenate(found) if found else np.zeros((0, 2), np.int64)
-    return np.unique(np.sort(pairs, axis=1), axis=0) if len(pairs) else pairs
+    return unique_rows(np.sort(pairs, axis=1)) if len(pairs) else pairs
 
 
 def _directed_edges(f: np.ndarray) -> np.ndarray:
@@ -340,13 +343,17 @@ def validate_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh",
 
 
 def new_defects(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.ndarray,
-                original_faces: np.ndarray, check_self_intersections: bool = True) -> list[str]:
+                original_faces: np.ndarray, check_self_intersections: bool = True,
+                embedded: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:
     """What makes an edit's result an invalid solid, not counting what it kept from M_o: messages.
 
     The result must be closed, edge-manifold, consistently oriented and free of
     self-intersections, except for defects copied from M_o untouched: a boundary edge
     of a verbatim M_o face that is a boundary edge of M_o too, and an intersecting pair
     of two verbatim M_o faces (see :func:`~cm_mitsuba.mesh.verbatim_faces`). Empty if valid.
+    ``embedded`` is a mesh whose faces are known not to cross each other (the Boolean result
+    a band was re-made in): pairs of faces both copied from it are not tested either, which
+    leaves the band's faces against everything instead of all new faces (seconds at 100k).
     """
     v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
     if len(v) == 0 or len(f) == 0:
@@ -375,7 +382,8 @@ def new_defects(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.n
     if misoriented:
         defects.append(f"inconsistent orientation: {misoriented} edges traversed twice in one direction")
     if check_self_intersections:
-        pairs = self_intersecting_face_pairs(v, f, among=~kept)
+        changed = ~kept if embedded is None else ~kept & (verbatim_faces(v, f, *embedded)[0] < 0)
+        pairs = self_intersecting_face_pairs(v, f, among=changed)
         if len(pairs):
             defects.append(f"self-intersecting: {len(pairs)} face pairs (e.g. faces {pairs[0, 0]} and "
                            f"{pairs[0, 1]} at {_where(v[f[pairs[0]]])})")
@@ -496,6 +504,14 @@ def _prepared_operand(mesh, name: str, check_self_intersections: bool) -> tuple[
     return v, f, kept, notes
 
 
+def validate_operand(mesh, name: str) -> None:
+    """The checks :func:`boolean_merge` makes of an operand (welded and re-oriented first),
+    self-intersections included; raises :class:`MeshDefectError` naming ``name``. For callers
+    that refine an operand by splitting edges at their midpoints (which cannot make a surface
+    cross itself) before the Boolean: the small unrefined mesh is the one worth testing."""
+    _prepared_operand(mesh, name, True)
+
+
 # ----------------------------------------------------------------------------
 #  Where the Boolean works on M_o
 # ----------------------------------------------------------------------------
@@ -533,18 +549,11 @@ def faces_near(vertices_a: np.ndarray, faces_a: np.ndarray, vertices_b: np.ndarr
         return near
     lo_b, hi_b = tb.min(axis=(0, 1)) - gap, tb.max(axis=(0, 1)) + gap
     cand = np.flatnonzero(np.all((ta.min(1) <= hi_b) & (ta.max(1) >= lo_b), axis=1))
-    a = ta[cand]
-    lo_a, hi_a = a.min(1), a.max(1)
-    order = np.argsort(tb.min(1)[:, 0], kind="stable")
-    tb = tb[order]
-    lo_b, hi_b = tb.min(1), tb.max(1)
-    width = float((hi_b[:, 0] - lo_b[:, 0]).max())
-    first = np.searchsorted(lo_b[:, 0], lo_a[:, 0] - gap - width, side="left")
-    end = np.searchsorted(lo_b[:, 0], hi_a[:, 0] + gap, side="right")
-    for i, j in _range_pairs(first, end):
-        keep = np.all((lo_b[j] <= hi_a[i] + gap) & (lo_a[i] <= hi_b[j] + gap), axis=1)
-        i, j = i[keep], j[keep]
-        hit = _triangle_pairs_intersect(a[i], tb[j], -gap)
+    both = np.concatenate([ta[cand], tb])
+    of_a = np.arange(len(both)) < len(cand)
+    for i, j in _box_pairs(both.min(1), both.max(1), gap, of_a):
+        i, j = i[~of_a[j]], j[~of_a[j]]      # i < j: a face of A, then one of B
+        hit = _triangle_pairs_intersect(both[i], both[j], -gap)
         near[cand[i[hit]]] = True
     return near
 
@@ -986,7 +995,7 @@ def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float,
     for _ in range(int(max_rounds)):
         corners = np.stack([f, np.roll(f, -1, axis=1)], axis=2)          # (F,3,2): edge k = (f[k], f[k+1])
         keys = np.sort(corners, axis=2).reshape(-1, 2)
-        edges, inverse = np.unique(keys, axis=0, return_inverse=True)
+        edges, inverse = unique_rows(keys, return_inverse=True)
         length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
         long = length > max_edge
         if where is not None and long.any():

@@ -33,7 +33,7 @@ import numpy as np
 from .errors import Failure
 from .gltf import glb_problems
 from .io import InputError, atomic_path, load_glb_parts, write_image
-from .mesh import vertex_normals
+from .mesh import unique_rows, vertex_normals
 from .objects import TexturedMesh
 from .texture_regions import (GREY, TextureDataError, TextureRegions, _checked_mesh, _mesh_arrays, corner_uv,
                               transfer_colors)
@@ -383,7 +383,7 @@ def _vertices_of_corners(v, normals, faces, uv):
     """Split vertices where a position carries several UVs: (positions, normals, faces, uv)."""
     corner_uv_ = np.ascontiguousarray(uv.reshape(-1, 2), np.float64)
     key = np.column_stack([faces.reshape(-1), corner_uv_.view(np.int64)])
-    uniq, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    uniq, first, inverse = unique_rows(key, return_index=True, return_inverse=True)
     return v[uniq[:, 0]], normals[uniq[:, 0]], inverse.reshape(-1, 3), corner_uv_[first]
 
 

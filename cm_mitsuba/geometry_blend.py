@@ -25,13 +25,13 @@ import mitsuba as mi
 from scipy.spatial import cKDTree
 
 from .boolean import (ORIGINAL, BooleanResult, MeshDefectError, boolean_merge, new_defects, refine_mesh,
-                      self_intersecting_face_pairs)
+                      self_intersecting_face_pairs, validate_operand)
 from .cameras import View, rig
 from .errors import InvalidResult, ctrl_c_stops
-from .mesh import checked_arrays, vertex_normals
+from .mesh import Surface, checked_arrays, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
-from .render import render_mesh_pass
+from .render import render_mesh_passes
 from .remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
 from .sdfgrid import SDFGrid
 from .plugins.sdf_normal import integrator_dict
@@ -118,12 +118,17 @@ class BlendResult:
 
 # ----------------------------------------------------------------- rendering
 
-def view_targets(merged: tuple[np.ndarray, np.ndarray], reference: tuple[np.ndarray, np.ndarray],
-                 opt_faces: np.ndarray, in_faces: np.ndarray, view: View) -> ViewTargets:
-    """n_t, n_e, mask^opt and the blended target n_p = Γ(n_t, n_e, mask^opt) for one view."""
-    vt, ft = merged
-    t = render_mesh_pass(vt, ft, view, opt_faces.astype(np.float32) * 2 + in_faces)
-    e = render_mesh_pass(*reference, view)
+def all_view_targets(merged: tuple[np.ndarray, np.ndarray], reference: tuple[np.ndarray, np.ndarray],
+                     opt_faces: np.ndarray, in_faces: np.ndarray, views: list[View]) -> list[ViewTargets]:
+    """:func:`view_targets` of every view (each mesh rendered from one scene)."""
+    passes_t = render_mesh_passes(*merged, views, opt_faces.astype(np.float32) * 2 + in_faces)
+    passes_e = render_mesh_passes(*reference, views)
+    return [view_targets(t, e, view) for t, e, view in zip(passes_t, passes_e, views)]
+
+
+def view_targets(t: dict[str, np.ndarray], e: dict[str, np.ndarray], view: View) -> ViewTargets:
+    """n_t, n_e, mask^opt and the blended target n_p = Γ(n_t, n_e, mask^opt) for one view, from
+    its mesh passes of M_t (faces tagged 2 on M_t^opt, +1 on M_t^in) and of the reference."""
     cov_t, cov_e = t["coverage"][..., 0] > 0.999, e["coverage"][..., 0] > 0.999
     tag = t["mask"][..., 0]
     # mask^opt: pixels fully on M_t^opt faces (tag 3) where the reference is seen too
@@ -291,20 +296,20 @@ def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, grid: S
               target_edge: float, iterations: int, reference: tuple | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Remesh the free band toward ``target_edge`` with its vertices projected onto the SDF's zero set;
-    with ``reference = (M_e vertices, faces, seam)``, then :func:`settle` it where the reference keeps
-    the Boolean's shape."""
+    with ``reference = (the Boolean's Surface, M_e's Surface, seam)``, then :func:`settle` it where the
+    reference keeps the Boolean's shape."""
     sdf, grad = numpy_field(grid)
     result = remesh_band(vertices, faces, free, target_edge, iterations=iterations,
                          project=lambda p: project_to_sdf(p, sdf, grad, steps=4))
     v = result.vertices
     if reference is not None:
-        v = settle(v, result.faces, result.free_mask, (vertices, faces), reference[:2], reference[2])
+        v = settle(v, result.faces, result.free_mask, *reference)
     v = untangle(v, result.faces, result.free_mask, sdf, grad)
     return v, result.faces, result.free_mask
 
 
-def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: tuple[np.ndarray, np.ndarray],
-           reference: tuple[np.ndarray, np.ndarray], seam: tuple[np.ndarray, float, float],
+def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: Surface, reference: Surface,
+           seam: tuple[np.ndarray, float, float],
            tolerance: float = COINCIDENT, smoothing: int = 8) -> np.ndarray:
     """Free vertices moved onto the Boolean's surface where the reference coincides with it.
 
@@ -323,10 +328,10 @@ def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: t
     idx = np.flatnonzero(free)
     if len(idx) == 0:
         return v
-    vb, fb = boolean
+    vb = boolean.vertices
     diag = float(np.linalg.norm(vb.max(0) - vb.min(0)))
-    _, _, on_reference = igl.point_mesh_squared_distance(v[idx], *reference)
-    gap = np.sqrt(igl.point_mesh_squared_distance(np.asarray(on_reference), vb, fb)[0]) / (tolerance * diag)
+    on_reference = reference.closest(v[idx])[2]
+    gap = boolean.distance(on_reference) / (tolerance * diag)
     t = np.clip((gap - 0.5) / 1.5, 0.0, 1.0)
     w = np.zeros(len(v))                    # frozen vertices are the Boolean's own: weight 0
     w[idx] = t * t * (3.0 - 2.0 * t)
@@ -338,8 +343,8 @@ def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: t
     points, r0, r1 = seam                   # after the smoothing, so it cannot leak toward the seam
     near_seam = np.clip((r1 - cKDTree(points).query(v[idx])[0]) / (r1 - r0), 0.0, 1.0)
     w[idx] = np.maximum(w[idx], near_seam * near_seam * (3.0 - 2.0 * near_seam))
-    _, _, on_boolean = igl.point_mesh_squared_distance(v[idx], vb, fb)
-    v[idx] = (1.0 - w[idx, None]) * np.asarray(on_boolean) + w[idx, None] * v[idx]
+    on_boolean = boolean.closest(v[idx])[2]
+    v[idx] = (1.0 - w[idx, None]) * on_boolean + w[idx, None] * v[idx]
     return v
 
 
@@ -362,7 +367,7 @@ def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, g
             break
         candidates = np.flatnonzero(free)
         centres = v[f[bad]].mean(axis=1)
-        near = cKDTree(centres).query(vertices[candidates])[0] < radius
+        near = within(vertices[candidates], centres, radius)
         # and always the Boolean's free vertices nearest each broken face, so every round freezes some
         nearest = cKDTree(vertices[candidates]).query(centres, k=min(8, len(candidates)))[1]
         near[np.asarray(nearest).ravel()] = True
@@ -518,7 +523,7 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     axis = _mean_normal(vt, ft, free_faces)
     views = rig(vt[free], n_views=cfg.views, elevations=cfg.elevations, axis=tuple(axis),
                 resolution=cfg.image_size, fill=0.8)
-    targets = [view_targets((vt, ft), (ve, fe), free_faces, regions.t_in_faces, v) for v in views]
+    targets = all_view_targets((vt, ft), (ve, fe), free_faces, regions.t_in_faces, views)
     # a view that sees none of the band supervises nothing: its iterations go to the others
     targets = [t for t in targets if t.weight.any()] or targets
     views = [t.view for t in targets]
@@ -587,11 +592,13 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     timings["loop"] = time.perf_counter() - loop_start
     seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
 
+    surfaces = (Surface(vt, ft), Surface(ve, fe), seam) if cfg.settle else None
+
     def bound(values: np.ndarray, run: list[float], stopped: bool, spent: dict) -> BlendResult:
         field_ = SDFGrid(values, grid.bbox_min, grid.bbox_max)
         t0 = time.perf_counter()
         v_out, f_out, band, frozen = bind_valid_band(vt, ft, free, field_, target_edge, cfg.remesh_iterations,
-                                                     reference=(ve, fe, seam) if cfg.settle else None)
+                                                     reference=surfaces)
         result = BlendResult(v_out, f_out, band, regions, field_, targets, free, run, len(run),
                              time.perf_counter() - start, stopped, {**spent, "bind": time.perf_counter() - t0})
         result.refrozen = frozen
@@ -667,14 +674,20 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     v_o, f_o = checked_arrays(*original, "original", MeshDefectError)
     edge = float(np.median(edge_lengths(v_o, f_o)))
     parts = region if operation == "replace" else (region,)
+    if check_region:
+        # Midpoint splits cannot make a surface cross itself: the unrefined parts are tested for
+        # self-intersections, not their refined copies (seconds on a 100k-face original).
+        for name, part in zip(("cut", "new") if operation == "replace" else ("region",), parts):
+            validate_operand(part, name)
     # M_o's resolution is needed where the band will be and a margin around it (coarse faces
     # right next to the band leave the remesher slivers that cross), not on the whole part
     diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0)))
     reach = REFINE_MARGIN * ((config or BlendConfig()).eps0 or EPS0_FRACTION * diag)
-    near = lambda p: np.sqrt(igl.point_mesh_squared_distance(p, v_o, f_o)[0]) < reach  # noqa: E731
+    surface_o = Surface(v_o, f_o)
+    near = lambda p: surface_o.distance(p) < reach  # noqa: E731
     refined = tuple(refine_mesh(*part, max_edge=edge, where=near) for part in parts)
     boolean = boolean_merge((v_o, f_o), refined if operation == "replace" else refined[0], operation,
-                            check_region_self_intersections=check_region)
+                            check_region_self_intersections=False)
     # With the region checked for self-intersections, the Boolean of two clean solids has none
     # (manifold3d guarantees it); the other checks are cheap.
     boolean_defects = new_defects(boolean.vertices, boolean.faces, v_o, f_o,
@@ -709,7 +722,7 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
                 continue
             blend = frame.from_unit(replace(blend, warm=None), boolean)
             t0 = time.perf_counter()
-            defects = new_defects(blend.vertices, blend.faces, v_o, f_o)
+            defects = new_defects(blend.vertices, blend.faces, v_o, f_o, embedded=(boolean.vertices, boolean.faces))
             if not defects:
                 if plain is None:
                     plain = seam_figures(boolean.vertices, boolean.faces, boolean, blend.regions.eps1, reference,
@@ -750,7 +763,7 @@ def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference
 
     diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
     angles = dihedral_angles(vertices, faces)
-    near = cKDTree(boolean.seam_points).query(vertices[angles.edges].mean(axis=1))[0] < 0.02 * diag
+    near = within(vertices[angles.edges].mean(axis=1), boolean.seam_points, 0.02 * diag)
     ref = (np.asarray(reference[0], np.float64), np.asarray(reference[1], np.int64))
     figures = band_figures(vertices, faces, band_faces(vertices, faces, boolean.seam_points, eps1),
                            (*ref, vertex_normals(*ref)), original, samples=6000)

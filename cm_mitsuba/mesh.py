@@ -45,6 +45,84 @@ def to_mitsuba(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh",
     return mesh
 
 
+def unique_rows(rows: np.ndarray, return_index: bool = False, return_inverse: bool = False,
+                return_counts: bool = False):
+    """``np.unique(rows, axis=0, ...)`` with the same outputs, several times faster.
+
+    Rows come back in lexicographic order; ``index`` is each row's first occurrence,
+    ``inverse`` is 1-D. numpy compares rows as structured records, which is slow on
+    100k-face meshes (edges, positions, faces); here integer rows whose value ranges fit
+    are packed into one int64 key, other rows are lexsorted column by column.
+    """
+    a = np.asarray(rows)
+    if a.ndim != 2:
+        raise ValueError(f"unique_rows takes a 2-D array, got shape {a.shape}")
+    n, k = a.shape
+    key = None
+    if np.issubdtype(a.dtype, np.integer) and n:
+        low = [int(c) for c in a.min(axis=0)]
+        span = [int(hi) - lo + 1 for hi, lo in zip(a.max(axis=0), low)]
+        if np.prod([float(s) for s in span]) < 2.0 ** 62:
+            key = np.zeros(n, np.int64)
+            for c in range(k):     # mixed radix, first column most significant: lexicographic order
+                key = key * span[c] + (a[:, c].astype(np.int64) - low[c])
+    if key is not None:
+        order = np.argsort(key, kind="stable")
+        sorted_key = key[order]
+        new = np.concatenate([[True], sorted_key[1:] != sorted_key[:-1]])
+    else:
+        order = np.lexsort(a.T[::-1]) if k else np.arange(n)
+        s = a[order]
+        new = np.concatenate([[True], (s[1:] != s[:-1]).any(axis=1)]) if n else np.zeros(0, bool)
+    out = [a[order[new]]]
+    if return_index:
+        out.append(order[new])
+    if return_inverse:
+        inverse = np.empty(n, np.int64)
+        inverse[order] = np.cumsum(new) - 1
+        out.append(inverse)
+    if return_counts:
+        out.append(np.diff(np.flatnonzero(np.concatenate([new, [True]]))))
+    return out[0] if len(out) == 1 else tuple(out)
+
+
+class Surface:
+    """A triangle mesh with its AABB tree (libigl), built once for many closest-point queries:
+    the tree of a 100k-face mesh costs as much as 10k queries."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        import igl
+
+        self.vertices = np.ascontiguousarray(vertices, np.float64)
+        self.faces = np.ascontiguousarray(faces, np.int64)
+        self._tree = igl.AABB()
+        self._tree.init(self.vertices, self.faces)
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(squared distance (N,), face (N,), closest point (N,3)) per point."""
+        p = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+        return self._tree.squared_distance(self.vertices, self.faces, p)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) distance from each point to the surface."""
+        return np.sqrt(self.closest(points)[0])
+
+    def __repr__(self) -> str:
+        return f"Surface(vertices={len(self.vertices)}, faces={len(self.faces)})"
+
+
+def within(points: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
+    """(N,) bool: the points closer than ``radius`` to some centre. The KD-tree search stops at
+    ``radius``, so points far from every centre cost little (most of a large mesh, seen
+    from a seam)."""
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(points) == 0 or len(centres) == 0:
+        return np.zeros(len(points), bool)
+    return cKDTree(np.asarray(centres, np.float64).reshape(-1, 3)).query(points, distance_upper_bound=radius)[0] < radius
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (V,3) of a triangle mesh.
 
@@ -117,7 +195,7 @@ def position_ids(*vertex_arrays: np.ndarray) -> list[np.ndarray]:
     """One integer id per distinct position over all the arrays, from the exact float64 bits
     (``-0.0`` counts as ``0.0``): equal ids mean bit-identical coordinates."""
     stacked = np.vstack([np.asarray(v, np.float64).reshape(-1, 3) for v in vertex_arrays]) + 0.0
-    _, ids = np.unique(np.ascontiguousarray(stacked).view(np.uint64), axis=0, return_inverse=True)
+    _, ids = unique_rows(np.ascontiguousarray(stacked).view(np.uint64), return_inverse=True)
     ids = ids.reshape(-1)
     bounds = np.cumsum([0] + [len(np.asarray(v).reshape(-1, 3)) for v in vertex_arrays])
     return [ids[bounds[k]:bounds[k + 1]] for k in range(len(vertex_arrays))]
@@ -139,7 +217,7 @@ def verbatim_faces(vertices: np.ndarray, faces: np.ndarray, original_vertices: n
     id_t, id_o = position_ids(v_t, v_o)
     key_t, rot_t = _canonical_rotation(id_t[f_t])
     key_o, rot_o = _canonical_rotation(id_o[f_o])
-    _, key_id = np.unique(np.vstack([key_o, key_t]), axis=0, return_inverse=True)
+    _, key_id = unique_rows(np.vstack([key_o, key_t]), return_inverse=True)
     key_id = key_id.reshape(-1)
     first = np.full(key_id.max() + 1 if len(key_id) else 0, -1, np.int64)
     first[key_id[:len(f_o)][::-1]] = np.arange(len(f_o))[::-1]      # duplicates: the first original face wins

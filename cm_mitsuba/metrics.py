@@ -11,6 +11,7 @@ import igl
 import numpy as np
 
 from .boolean import _edge_report, self_intersecting_face_pairs, signed_volume
+from .mesh import unique_rows, within
 
 __all__ = ["EdgeAngles", "dihedral_angles", "sample_surface", "chamfer_distance",
            "boundary_step", "identical_vertex_mask", "mesh_validity", "seam_metrics"]
@@ -36,7 +37,7 @@ def _diagonal(v: np.ndarray) -> float:
 
 
 def _unique_edges(f: np.ndarray) -> np.ndarray:
-    return np.unique(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    return unique_rows(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1))
 
 
 # ----------------------------------------------------------------------------
@@ -61,7 +62,7 @@ def dihedral_angles(vertices: np.ndarray, faces: np.ndarray) -> EdgeAngles:
     v, f = _arrays(vertices, faces)
     keys = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     owner = np.repeat(np.arange(len(f)), 3)
-    edges, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    edges, inverse, counts = unique_rows(keys, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     order = np.argsort(inverse, kind="stable")
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -137,9 +138,7 @@ def closest_points(points: np.ndarray, v: np.ndarray, f: np.ndarray):
 
 def band_faces(v: np.ndarray, f: np.ndarray, seam: np.ndarray, radius: float) -> np.ndarray:
     """(F,) bool: faces whose centroid lies within ``radius`` of a seam point."""
-    from scipy.spatial import cKDTree
-
-    return cKDTree(seam).query(v[f].mean(axis=1))[0] < radius
+    return within(v[f].mean(axis=1), seam, radius)
 
 
 def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: int = 0) -> dict:
@@ -324,12 +323,10 @@ def seam_metrics(result_vertices: np.ndarray, result_faces: np.ndarray, band_ver
     for name, sel in (("band", in_band), ("outside", ~in_band)):
         out[f"dihedral_{name}_p95"], out[f"dihedral_{name}_max"] = _percentile_max(angles.degrees[sel])
     if seam_points is not None:
-        from scipy.spatial import cKDTree
-
         if seam_radius is None or not seam_radius > 0:
             raise ValueError("seam_metrics: seam_points needs a seam_radius > 0")
         mid = v[angles.edges].mean(axis=1)
-        near = cKDTree(np.asarray(seam_points, np.float64)).query(mid)[0] < seam_radius
+        near = within(mid, seam_points, seam_radius)
         out["dihedral_seam_p95"], out["dihedral_seam_max"] = _percentile_max(angles.degrees[near])
 
     band_faces = band[f].all(axis=1)

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from .mesh import unique_rows
+
 
 @dataclass(repr=False)
 class TexturedMesh:
@@ -80,7 +82,7 @@ class TexturedMesh:
             out = (self.vertices.copy(), self.faces.copy(), self.uv.copy())
             return out + (np.arange(len(self.vertices)),) if with_index else out
         corners = np.stack([self.faces.ravel(), self.uv_faces.ravel()], axis=1)
-        pairs, inverse = np.unique(corners, axis=0, return_inverse=True)
+        pairs, inverse = unique_rows(corners, return_inverse=True)
         out = (self.vertices[pairs[:, 0]], inverse.reshape(-1, 3).astype(np.int64), self.uv[pairs[:, 1]])
         return out + (pairs[:, 0],) if with_index else out
 

@@ -33,6 +33,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .mesh import unique_rows
+
 __all__ = ["RemeshResult", "remesh_band", "project_to_sdf", "unique_edges", "edge_lengths", "valences",
            "mesh_defects", "mesh_is_valid"]
 
@@ -150,7 +152,7 @@ def mesh_defects(vertices: np.ndarray, faces: np.ndarray, closed: bool = True) -
     degenerate = repeated | (twice_area <= 1e-10 * longest ** 2)
     if degenerate.any():
         out.append(f"{degenerate.sum()} degenerate faces")
-    if len(np.unique(np.sort(f, axis=1), axis=0)) < len(f):
+    if len(unique_rows(np.sort(f, axis=1))) < len(f):
         out.append("duplicate faces")
     e = _edges(f)
     if (e.count > 2).any():

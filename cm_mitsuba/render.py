@@ -112,15 +112,25 @@ def render_pbr(meshes: list[mi.Mesh] | mi.Mesh, view: View, spp: int = 16, max_d
 def render_mesh_pass(vertices: np.ndarray, faces: np.ndarray, view: View, face_mask: np.ndarray | None = None,
                      spp: int = 4) -> dict[str, np.ndarray]:
     """The ``cm_mesh_aov`` pass of a mesh (smooth normals) as numpy arrays: normal, mask, depth, coverage."""
+    return render_mesh_passes(vertices, faces, [view], face_mask, spp)[0]
+
+
+def render_mesh_passes(vertices: np.ndarray, faces: np.ndarray, views, face_mask: np.ndarray | None = None,
+                       spp: int = 4) -> list[dict[str, np.ndarray]]:
+    """:func:`render_mesh_pass` from several views of one scene: the mesh is converted and its
+    BVH built once (a large mesh's set-up costs more than a small render)."""
     attrs = None if face_mask is None else {"mask": np.asarray(face_mask, np.float32)}
     mesh = to_mitsuba(vertices, faces, vertex_normals=vertex_normals(vertices, faces), face_attributes=attrs)
-    scene = mi.load_dict({"type": "scene", "mesh": mesh, "sensor": view.to_dict(spp)})
+    scene = mi.load_dict({"type": "scene", "mesh": mesh})
     props = mi.Properties()
     props["mask_attribute"] = "face_mask" if attrs else ""
     integrator = MeshAOVIntegrator(props)
+    out = []
     with dr.suspend_grad():
-        image = mi.render(scene, integrator=integrator, spp=spp)
-    return {k: np.array(v) for k, v in split_aovs(image, integrator.aov_names()).items()}
+        for view in views:
+            image = mi.render(scene, integrator=integrator, sensor=mi.load_dict(view.to_dict(spp)), spp=spp)
+            out.append({k: np.array(v) for k, v in split_aovs(image, integrator.aov_names()).items()})
+    return out
 
 
 def ray_cast(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray):

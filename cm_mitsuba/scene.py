@@ -36,7 +36,7 @@ import mitsuba as mi
 
 from .color import to_linear, to_srgb
 from .io import atomic_path, write_image
-from .mesh import to_mitsuba, vertex_normals
+from .mesh import to_mitsuba, unique_rows, vertex_normals
 from .objects import TexturedMesh
 from .spec import SpecError
 
@@ -171,7 +171,7 @@ def _mesh_of(shape) -> TexturedMesh:
     params = mi.traverse(shape)
     v = np.array(params["vertex_positions"], np.float64).reshape(-1, 3)
     f = np.array(params["faces"], np.int64).reshape(-1, 3)
-    welded, index = np.unique(v, axis=0, return_inverse=True)
+    welded, index = unique_rows(v, return_inverse=True)
     faces = index.reshape(-1)[f]
     uv = None
     if shape.has_vertex_texcoords():

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_path
-from .mesh import vertex_normals
+from .mesh import unique_rows, vertex_normals
 from .objects import TexturedMesh
 from .scene import ASSETS, SceneObject, principled_xml, scene_with, shape_xml, write_mesh_ply
 
@@ -32,7 +32,7 @@ def fused_normals(parts: list[TexturedMesh]) -> list[np.ndarray]:
     so the boundary between the preserved and the new part shades without a line."""
     vertices = np.vstack([p.vertices for p in parts])
     offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
-    welded, index = np.unique(vertices, axis=0, return_inverse=True)
+    welded, index = unique_rows(vertices, return_inverse=True)
     index = index.reshape(-1)
     faces = np.vstack([index[p.faces + o] for p, o in zip(parts, offsets[:-1])])
     n = vertex_normals(welded, faces)

@@ -11,10 +11,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .export import bake_new_region, export_glb, load_glb_back
 from .io import write_image, write_json
+from .mesh import within
 from .objects import TexturedMesh
 from .texture import HarmonizationConfig, harmonize_texture
 from .texture_metrics import texture_report
@@ -67,7 +67,7 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     # The preserved palette the new region is matched to: M_t^pr around it (within `palette` of the
     # diagonal), so an edit on one face of an object matches that face, not the whole object.
     if palette is not None:
-        near = cKDTree(new_points).query(fused_vertices[pr_f].mean(axis=1))[0] < palette * diag
+        near = within(fused_vertices[pr_f].mean(axis=1), new_points, palette * diag)
         if near.sum() >= 50:
             pr_f = pr_f[near]
     pr_points, _ = sample_faces(fused_vertices, pr_f, int(1.5 * samples), seed + 1)

@@ -19,7 +19,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .color import delta_e2000, lab_from_srgb, to_srgb
-from .mesh import vertex_normals
+from .mesh import vertex_normals, within
 from .objects import TexturedMesh
 
 
@@ -30,7 +30,7 @@ def closeup_views(seam: np.ndarray, vertices: np.ndarray, faces: np.ndarray, vie
     normal = vertex_normals(vertices, faces)[cKDTree(vertices).query(seam)[1]].sum(axis=0)
     normal = normal / max(np.linalg.norm(normal), 1e-12)
     diag = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
-    around = vertices[cKDTree(seam).query(vertices)[0] < 0.12 * diag]
+    around = vertices[within(vertices, seam, 0.12 * diag)]
     return rig(around if len(around) else seam, n_views=views, elevations=(55.0,), axis=tuple(normal),
                resolution=size, fill=0.8)
 

@@ -149,6 +149,12 @@ def test_bad_input_gets_one_clear_error():
                       BlendConfig(iterations=0))
     with pytest.raises(BooleanMergeError, match="(?i)operation"):
         fuse_geometry(edit.original, edit.region, edit.reference, "subtract", BlendConfig(iterations=0))
+    # a region that crosses itself is refused by name, before it is refined (refinement keeps the
+    # shape, so the small unrefined mesh is what gets the self-intersection test)
+    rv, rf = edit.region
+    twice = (np.vstack([rv, rv + 0.3 * (rv.max(0) - rv.min(0))]), np.vstack([rf, rf + len(rv)]))
+    with pytest.raises(MeshDefectError, match=r"region cannot enter a Boolean: self-intersection: \d+ pairs"):
+        fuse_geometry(edit.original, twice, edit.reference, "union", BlendConfig(iterations=0))
 
 
 def test_inputs_are_not_modified():

@@ -53,6 +53,7 @@ import numpy as np
 from scipy import ndimage
 
 from .. import procedural as P
+from ..mesh import unique_rows
 from ..objects import TexturedMesh
 from ..spec import EditSpec, SpecError
 from ..render import ray_cast
@@ -179,7 +180,7 @@ def edit_parameters(spec: EditSpec, own: dict | None = None) -> dict:
 
 def welded(mesh: TexturedMesh) -> tuple[np.ndarray, np.ndarray]:
     """The geometry with vertices of equal position merged (files split them on UV seams)."""
-    v, inverse = np.unique(mesh.vertices, axis=0, return_inverse=True)
+    v, inverse = unique_rows(mesh.vertices, return_inverse=True)
     f = inverse.reshape(-1)[mesh.faces]
     keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
     return P.check_closed_mesh(v, f[keep], "the original mesh")

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from .. import procedural as P
 from ..io import load_object, write_json
-from ..mesh import vertex_normals
+from ..mesh import unique_rows, vertex_normals
 
 #: (folder, file) of the closed shared meshes; the open photoscan and the two-part avocado are
 #: bad-input cases, not edits.
@@ -84,14 +84,14 @@ def suite_meshes(shared: str | os.PathLike | None) -> list[tuple[str, str]]:
 
 def _welded(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Welded geometry and, per welded vertex, whether it lies on a texture seam."""
-    v, inverse = np.unique(mesh.vertices, axis=0, return_inverse=True)
+    v, inverse = unique_rows(mesh.vertices, return_inverse=True)
     inverse = inverse.reshape(-1)
     f = inverse[mesh.faces]
     keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
     seam = np.zeros(len(v), bool)
     if mesh.uv is not None and mesh.texture is not None:
         if mesh.uv_faces is not None:   # OBJ-style: a position with several UV indices is on a seam
-            pairs = np.unique(np.stack([f.ravel(), mesh.uv_faces.ravel()], 1), axis=0)
+            pairs = unique_rows(np.stack([f.ravel(), mesh.uv_faces.ravel()], 1))
             seam = np.bincount(pairs[:, 0], minlength=len(v)) > 1
         else:                           # split vertices: a position stored more than once
             seam = np.bincount(inverse, minlength=len(v)) > 1

@@ -1,0 +1,49 @@
+"""The array helpers every stage uses: they must give exactly what the slower spelling gives."""
+from __future__ import annotations
+
+import igl
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from cm_mitsuba.mesh import Surface, unique_rows, within
+
+
+@pytest.mark.parametrize("rows", [
+    np.random.default_rng(0).integers(0, 1000, (5000, 2)),            # edges: packed into one key
+    np.random.default_rng(1).integers(-5, 5, (800, 3)),               # negative ids
+    np.random.default_rng(2).integers(0, 2 ** 40, (600, 3)),          # too wide to pack: lexsorted
+    np.random.default_rng(3).random((900, 3)).round(1),               # float positions with repeats
+    np.random.default_rng(4).random((700, 3)).view(np.uint64),        # position bits
+    np.array([[0.0, 1.0], [-0.0, 1.0], [0.0, 1.0]]),                  # -0.0 equals 0.0, as in numpy
+    np.zeros((0, 3), np.int64),
+], ids=["edges", "negative", "wide", "floats", "bits", "signed-zero", "empty"])
+def test_unique_rows_matches_numpy(rows):
+    for flags in [(False, False, False), (True, True, True), (False, True, False), (True, False, True)]:
+        ours = unique_rows(rows, *flags)
+        theirs = np.unique(rows, axis=0, return_index=flags[0], return_inverse=flags[1], return_counts=flags[2])
+        ours, theirs = (ours, theirs) if isinstance(ours, tuple) else ((ours,), (theirs,))
+        assert len(ours) == len(theirs)
+        for a, b in zip(ours, theirs):
+            assert np.array_equal(a, np.asarray(b).reshape(np.shape(a))), flags
+
+
+def test_within_matches_a_full_nearest_neighbour_query():
+    rng = np.random.default_rng(5)
+    points, centres = rng.random((4000, 3)) * 10, rng.random((50, 3)) * 10
+    expected = cKDTree(centres).query(points)[0] < 1.5
+    assert 0 < expected.sum() < len(points)
+    assert np.array_equal(within(points, centres, 1.5), expected)
+    assert not within(points, np.zeros((0, 3)), 1.0).any() and within(np.zeros((0, 3)), centres, 1.0).shape == (0,)
+
+
+def test_surface_answers_like_a_one_off_query():
+    s = trimesh.creation.icosphere(3)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces, np.int64)
+    p = np.random.default_rng(6).normal(size=(500, 3)) * 1.5
+    surface = Surface(v, f)
+    for ours, theirs in zip(surface.closest(p), igl.point_mesh_squared_distance(p, v, f)):
+        assert np.array_equal(ours, theirs)
+    assert np.allclose(surface.distance(p), np.abs(np.linalg.norm(p, axis=1) - 1.0), atol=0.02)
+    assert "faces=1280" in repr(surface)
