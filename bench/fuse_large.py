@@ -6,9 +6,10 @@ M_e as the smooth union re-meshed by marching cubes); the three meshes are writt
 and ``cm-mitsuba fuse`` runs on them in a fresh process, default settings. Reported per
 mesh: wall-clock of the command, the optimisation loop's share, the stages' timings.
 
-    python bench/fuse_large.py [--meshes fish penguin100k] [--iterations 1000]
+    python bench/fuse_large.py [--meshes fish penguin100k] [--iterations 1000] [--repeat 3]
 
-The last line is a JSON object.
+With ``--repeat N`` every command runs N times and the medians are reported (wall-clock on
+these shared 2-core machines varies by ~20 % from run to run). The last line is a JSON object.
 """
 from __future__ import annotations
 
@@ -54,6 +55,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--meshes", nargs="+", default=list(MESHES), choices=list(MESHES))
     ap.add_argument("--iterations", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=1, help="runs per mesh; medians are reported")
     args = ap.parse_args()
     if not SHARED.is_dir():
         print(json.dumps({"skipped": f"{SHARED} not found"}))
@@ -63,24 +65,33 @@ def main() -> None:
         tmp = Path(tmp)
         for name in args.meshes:
             case = make_case(name, tmp)
-            out = tmp / f"{name}_out"
-            t0 = time.perf_counter()
-            run = subprocess.run([sys.executable, "-m", "cm_mitsuba.cli", "fuse", case["original"], case["region"],
-                                  case["reference"], "--iterations", str(args.iterations), "--out", str(out),
-                                  "--quiet", "--json"], capture_output=True, text=True)
-            wall = time.perf_counter() - t0
+            walls, reports = [], []
+            for k in range(max(1, args.repeat)):
+                out = tmp / f"{name}_out{k}"
+                t0 = time.perf_counter()
+                run = subprocess.run([sys.executable, "-m", "cm_mitsuba.cli", "fuse", case["original"],
+                                      case["region"], case["reference"], "--iterations", str(args.iterations),
+                                      "--out", str(out), "--quiet", "--json"], capture_output=True, text=True)
+                walls.append(time.perf_counter() - t0)
+                if run.returncode not in (0, 1):
+                    break
+                reports.append(json.loads((out / "geometry.json").read_text()))
             if run.returncode not in (0, 1):
                 results[name] = {"faces": case["faces"], "failed": run.stderr.strip().splitlines()[-1:]}
                 continue
-            report = json.loads((out / "geometry.json").read_text())
-            loop = report["timings"]["loop"]
-            results[name] = {"faces": case["faces"], "exit": run.returncode, "wall_s": round(wall, 1),
-                             "loop_s": round(loop, 1), "outside_loop_share": round(1 - loop / wall, 3),
-                             "timings": report["timings"], "output": report["output"], "refrozen": report["refrozen"],
+            report = reports[-1]
+            wall = float(np.median(walls))
+            loop = float(np.median([r["timings"]["loop"] for r in reports]))
+            share = float(np.median([1 - r["timings"]["loop"] / w for r, w in zip(reports, walls)]))
+            timings = {k: float(np.median([r["timings"][k] for r in reports])) for k in report["timings"]}
+            results[name] = {"faces": case["faces"], "exit": run.returncode, "runs": len(walls),
+                             "wall_s": round(wall, 1), "wall_s_runs": [round(w, 1) for w in walls],
+                             "loop_s": round(loop, 1), "outside_loop_share": round(share, 3),
+                             "timings": timings, "output": report["output"], "refrozen": report["refrozen"],
                              "dihedral_seam_max": report["fused"]["dihedral_seam_max"],
                              "boolean_dihedral_seam_max": report["boolean"]["dihedral_seam_max"]}
-            print(f"{name}: {case['faces']} faces, {wall:.1f} s wall, loop {loop:.1f} s "
-                  f"({100 * loop / wall:.0f}%), output {report['output']}", file=sys.stderr)
+            print(f"{name}: {case['faces']} faces, median of {len(walls)}: {wall:.1f} s wall, loop {loop:.1f} s "
+                  f"(outside the loop {100 * share:.0f}%), output {report['output']}", file=sys.stderr)
     print(json.dumps(results))
 
 

@@ -32,7 +32,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .errors import BadInput
-from .mesh import position_ids, unique_rows, verbatim_faces, vertex_normals
+from .mesh import isin, position_ids, unique_rows, verbatim_faces, vertex_normals
 
 __all__ = [
     "ORIGINAL", "REGION", "CUT", "CREATED", "OPERATIONS",
@@ -207,7 +207,7 @@ def _box_pairs(lo: np.ndarray, hi: np.ndarray, tol: float, interest: np.ndarray 
     key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
     if interest is not None:   # only cells that hold a box of interest
         key_interest = np.unique(key[interest[owner]])
-        keep = np.isin(key, key_interest)
+        keep = isin(key, key_interest)
         owner, key = owner[keep], key[keep]
         c = c[keep]
     order = np.argsort(key, kind="stable")
@@ -279,7 +279,7 @@ def _edge_report(f: np.ndarray) -> tuple[int, int, int]:
     manifold = und_keys[und_counts == 2]
     twice = dir_keys[dir_counts > 1]
     twice_und = np.minimum(twice // n, twice % n) * n + np.maximum(twice // n, twice % n)
-    return int((und_counts == 1).sum()), int((und_counts > 2).sum()), int(np.isin(twice_und, manifold).sum())
+    return int((und_counts == 1).sum()), int((und_counts > 2).sum()), int(isin(twice_und, manifold).sum())
 
 
 def _count(n: int, noun: str) -> str:
@@ -366,11 +366,11 @@ def new_defects(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.n
     he = _directed_edges(f)
     n = int(max(id_t.max(initial=0), id_o.max(initial=0))) + 1
     key = _edge_keys(id_t[he], n)
-    open_edge = ~np.isin(_edge_keys(id_t[he[:, ::-1]], n), key)
+    open_edge = ~isin(_edge_keys(id_t[he[:, ::-1]], n), key)
     he_o = _directed_edges(f_o)
     key_o = _edge_keys(id_o[he_o], n)
-    open_o = key_o[~np.isin(_edge_keys(id_o[he_o[:, ::-1]], n), key_o)]
-    inherited = np.repeat(kept, 3) & np.isin(key, open_o)
+    open_o = key_o[~isin(_edge_keys(id_o[he_o[:, ::-1]], n), key_o)]
+    inherited = np.repeat(kept, 3) & isin(key, open_o)
     defects = []
     new_open = open_edge & ~inherited
     if new_open.any():
@@ -562,7 +562,7 @@ def _loop_edges(f: np.ndarray, near: np.ndarray, n: int) -> np.ndarray:
     """Directed edges (a, b) of near faces whose twin (b, a) belongs to a far face: the loop L."""
     he_near = _directed_edges(f[near])
     he_far = _directed_edges(f[~near])
-    twin = np.isin(_edge_keys(he_near[:, ::-1], n), _edge_keys(he_far, n))
+    twin = isin(_edge_keys(he_near[:, ::-1], n), _edge_keys(he_far, n))
     return he_near[twin]
 
 
@@ -582,14 +582,14 @@ def near_faces(vertices: np.ndarray, faces: np.ndarray, operands: list[tuple[np.
         pinched = np.flatnonzero(np.bincount(loop[:, 0], minlength=len(v)) > 1)
         if len(pinched) == 0:
             return near
-        near |= np.isin(f, pinched).any(axis=1)
+        near |= isin(f, pinched).any(axis=1)
 
 
 def _boundary_loops(f: np.ndarray, n: int) -> list[np.ndarray]:
     """Directed boundary edges (edges without a twin), grouped into connected loops."""
     he = _directed_edges(f)
     keys = _edge_keys(he, n)
-    boundary = he[~np.isin(_edge_keys(he[:, ::-1], n), keys)]
+    boundary = he[~isin(_edge_keys(he[:, ::-1], n), keys)]
     if len(boundary) == 0:
         return []
     _, label = connected_components(coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])),
@@ -827,7 +827,7 @@ def _stitched(piece: _Piece, v_o: np.ndarray, f_o: np.ndarray, near: np.ndarray,
     he_piece = _directed_edges(piece.faces)
     n = len(vertices)
     keys_piece = _edge_keys(he_piece, n)
-    open_piece = he_piece[~np.isin(_edge_keys(he_piece[:, ::-1], n), keys_piece)]
+    open_piece = he_piece[~isin(_edge_keys(he_piece[:, ::-1], n), keys_piece)]
     want = np.sort(_edge_keys(to_out[loop], n)) if len(loop) else np.zeros(0, np.int64)
     got = np.sort(_edge_keys(open_piece, n))
     if not np.array_equal(want, got):

@@ -28,7 +28,7 @@ from .boolean import (ORIGINAL, BooleanResult, MeshDefectError, boolean_merge, n
                       self_intersecting_face_pairs, validate_operand)
 from .cameras import View, rig
 from .errors import InvalidResult, ctrl_c_stops
-from .mesh import Surface, checked_arrays, vertex_normals, within
+from .mesh import Surface, checked_arrays, isin, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .render import render_mesh_passes
@@ -398,7 +398,7 @@ def broken_faces(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray) -> n
     angles = dihedral_angles(vertices, faces)
     folded = angles.edges[angles.degrees > FOLD_DEGREES]
     if len(folded):
-        hit = np.isin(faces, np.unique(folded)).sum(axis=1) >= 2
+        hit = isin(faces, folded).sum(axis=1) >= 2
         bad |= hit & in_band
     return bad
 

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .mesh import unique_rows
+from .mesh import isin, unique_rows
 
 __all__ = ["RemeshResult", "remesh_band", "project_to_sdf", "unique_edges", "edge_lengths", "valences",
            "mesh_defects", "mesh_is_valid"]
@@ -305,7 +305,7 @@ class _Band:
             length = np.linalg.norm(self.P[a] - self.P[b], axis=1)
             _, pinned = self.features(e)
             cand = np.flatnonzero(self.free[a] & self.free[b] & ~pinned[a] & ~pinned[b] & (e.count == 2)
-                                  & (length < min_len) & ~np.isin(e.key, rejected))
+                                  & (length < min_len) & ~isin(e.key, rejected))
             # New edges longer than max_len are the usual reason to refuse; filter them before choosing, so a
             # refused collapse does not block its neighbours' turn.
             corners = _csr(self.F.ravel(), np.arange(self.F.size), len(self.P))

@@ -80,10 +80,11 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
         _, _, d2 = closest_surface_points(points, original.vertices, original.faces)
         return np.clip((np.sqrt(d2) - on_original * diag) / (blend * diag), 0.0, 1.0)
 
-    def initial(points: np.ndarray) -> np.ndarray:
+    def initial(points: np.ndarray, off: np.ndarray) -> np.ndarray:
         # New surface that still lies on M_o (the re-made band away from the fillet) keeps M_o's
-        # texture; it fades into M_e's colours over `blend` of distance from M_o's surface.
-        w = off_original(points)[:, None]
+        # texture; it fades into M_e's colours over `blend` of distance from M_o's surface
+        # (``off`` = off_original(points)).
+        w = off[:, None]
         generated = transfer_colors(points, reference, pbr=True)
         if image_projection is not None:
             image, view = image_projection
@@ -94,17 +95,20 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
             generated[seen, :3] = rgb[seen, :3]
         return ((1 - w) * transfer_colors(points, original, pbr=True) + w * generated).astype(np.float32)
 
-    new_colors = initial(new_points)
+    freedom = off_original(new_points)
+    new_colors = initial(new_points, freedom)
     pr_colors = transfer_colors(pr_points, original, pbr=True)
     seconds = {"transfer": lap()}
     # Harmonisation acts where the surface is new; on M_o's surface it keeps M_o's texture.
     result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, config,
-                               freedom=off_original(new_points))
+                               freedom=freedom)
     seconds["harmonise"] = lap()
     # Baked per texel from the full-detail initial colours plus the harmonising residual field
     # (the samples alone would blur texture detail finer than their spacing), gated the same way.
-    field = lambda p: np.clip(initial(p) + off_original(p)[:, None] * result.residual.eval_numpy(p),  # noqa: E731
-                              0.0, 1.0)
+    def field(p: np.ndarray) -> np.ndarray:
+        off = off_original(p)
+        return np.clip(initial(p, off) + off[:, None] * result.residual.eval_numpy(p), 0.0, 1.0)
+
     atlas = bake_new_region(fused_vertices, new_f, field, texture_size=texture_size, max_size=4 * texture_size)
     seconds["bake"] = lap()
     export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image)

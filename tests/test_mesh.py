@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from cm_mitsuba.mesh import Surface, unique_rows, within
+from cm_mitsuba.mesh import Surface, isin, unique_rows, within
 
 
 @pytest.mark.parametrize("rows", [
@@ -47,3 +47,11 @@ def test_surface_answers_like_a_one_off_query():
         assert np.array_equal(ours, theirs)
     assert np.allclose(surface.distance(p), np.abs(np.linalg.norm(p, axis=1) - 1.0), atol=0.02)
     assert "faces=1280" in repr(surface)
+
+
+def test_isin_matches_numpy():
+    rng = np.random.default_rng(7)
+    values, test = rng.integers(0, 2 ** 40, (300, 3)), rng.integers(0, 2 ** 40, 500)
+    test[:100] = values.ravel()[:100]
+    for v, t in [(values, test), (values, test[:0]), (values[:0], test), (np.arange(10) - 5, np.array([-3, 4, 99]))]:
+        assert np.array_equal(isin(v, t), np.isin(v, t))

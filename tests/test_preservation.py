@@ -193,7 +193,9 @@ OTHER_MANIFOLD = os.environ.get("CM_MITSUBA_OTHER_MANIFOLD", "manifold3d==4.0.0"
 @pytest.mark.slow
 def test_core_geometry_tests_pass_with_the_other_manifold3d(tmp_path):
     """Run this module and the Boolean tests against the other major manifold3d release (installed
-    into a scratch folder that shadows the locked one). Skipped when the registry is unreachable."""
+    into a scratch folder that shadows the locked one). Skipped when the registry is unreachable.
+    The guard's tests (a monkeypatched blend, whatever the Boolean) are left out: a minute of the
+    suite's budget that tests nothing about the library."""
     target = tmp_path / "site"
     pip = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check",
                           "--no-deps", "--target", str(target), OTHER_MANIFOLD],
@@ -206,7 +208,8 @@ def test_core_geometry_tests_pass_with_the_other_manifold3d(tmp_path):
                            capture_output=True, text=True, env=env, cwd=tmp_path)
     assert str(target) in probe.stdout, probe.stdout + probe.stderr     # the scratch copy shadows the lock's
     assert probe.stdout.split()[-1] == OTHER_MANIFOLD.split("==")[-1]
-    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "not slow",
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          "-m", "not slow and not guard",
                           str(ROOT / "tests" / "test_preservation.py"), str(ROOT / "tests" / "test_boolean.py")],
                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
@@ -292,6 +295,7 @@ def _raw_faces(mesh, v, f, selected):
     return np.flatnonzero(match >= 0)
 
 
+@pytest.mark.guard
 def test_invalid_blend_is_never_reported_as_success(tmp_path, capsys, monkeypatch):
     """A blend that breaks the mesh: the Boolean is written instead, exit 1, last line says so."""
     from cm_mitsuba import geometry_blend, procedural
@@ -330,6 +334,7 @@ def _small_case():
     return edit.original, edit.region, edit.reference
 
 
+@pytest.mark.guard
 def test_blend_worse_than_the_boolean_is_refused(monkeypatch):
     """The guard compares the seam with the plain Boolean's: worse on any figure → retried, then refused."""
     from cm_mitsuba import geometry_blend
@@ -354,6 +359,7 @@ def test_blend_worse_than_the_boolean_is_refused(monkeypatch):
     assert blend.rejected and np.array_equal(blend.vertices, boolean.vertices)          # the Boolean is the output
 
 
+@pytest.mark.guard
 def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
     """A valid blend whose band had to be refrozen is not the end: the next settings are tried and
     the best valid seam is kept."""
@@ -377,6 +383,7 @@ def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
     assert not blend.rejected
 
 
+@pytest.mark.guard
 def test_an_optimisation_that_made_the_band_worse_keeps_the_warm_start(monkeypatch):
     """The warm start bound as it is competes with the optimised bands: when optimising moved the
     band off the reference, the warm start's band is what is written."""
