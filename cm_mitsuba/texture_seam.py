@@ -6,7 +6,10 @@ a label pass says which pixels show the new material. From these:
 
 * :func:`seam_figures`: CIEDE2000 between adjacent pixels on either side of the preserved/new
   boundary (same surface: their depths agree), the same pixel pairs on the original's
-  render, and the L* gap between rings just inside and just outside the new region;
+  render, and the L* gap between rings just inside and just outside the new region along
+  that boundary (:func:`seam_rings`), in the result's render and in the original's: on a
+  patterned texture the rings differ by several L* with no edit at all (spot's patches: -9.9),
+  so ``ring_gap_added``, their difference, is what the edit changed;
 * :func:`delta_e_map`: a per-pixel CIEDE2000 map of the result against the original.
 
 The texture stage reports these for every edit, ``cm-mitsuba metrics`` for a GLB, and the
@@ -74,12 +77,29 @@ def seam_pixel_pairs(new: np.ndarray, covered: np.ndarray, depth: np.ndarray, to
     return (rows_a, cols_a), (rows_b, cols_b)
 
 
-def ring_gap(image: np.ndarray, new: np.ndarray, covered: np.ndarray, width: int = 4) -> float:
-    """Mean rendered L* of the ring ``width`` px inside the new region minus that just outside it."""
-    inside = ndimage.distance_transform_edt(new)
-    outside = ndimage.distance_transform_edt(~new)
-    ring_in = covered & new & (inside >= 1) & (inside <= width)
-    ring_out = covered & ~new & (outside >= 1) & (outside <= width)
+def seam_rings(new: np.ndarray, covered: np.ndarray, depth: np.ndarray, width: int = 4,
+               tol: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """(inside, outside) ring masks: the pixels within ``width`` px of the new region's boundary
+    where that boundary is a seam on the surface (:func:`seam_pixel_pairs`: both sides at the same
+    depth), on the surface of that seam (depth within ``tol`` x ``width`` of the nearest seam
+    pixel's). Where the new part's silhouette lies over the surface behind it, the two sides are
+    different surfaces and not a seam: counted, its rim read as a lightness gap of 10-20 L* on the
+    suite's inserted spheres, whatever the texture."""
+    (ra, ca), (rb, cb) = seam_pixel_pairs(new, covered, depth)
+    edge = np.zeros(new.shape, bool)
+    edge[ra, ca] = edge[rb, cb] = True
+    if not edge.any():
+        return edge, edge
+    dist, (iy, ix) = ndimage.distance_transform_edt(~edge, return_indices=True)
+    nearest = depth[iy, ix]
+    on_seam = covered & (dist < width) & (np.abs(depth - nearest) < tol * width * np.maximum(nearest, 1e-12))
+    return on_seam & new, on_seam & ~new
+
+
+def ring_gap(image: np.ndarray, rings: tuple[np.ndarray, np.ndarray]) -> float:
+    """Mean rendered L* of the inside ring minus the outside ring (:func:`seam_rings`); NaN when
+    either has fewer than 10 pixels."""
+    ring_in, ring_out = rings
     if ring_in.sum() < 10 or ring_out.sum() < 10:
         return float("nan")
     lightness = lab_from_srgb(image)[..., 0]
@@ -88,7 +108,7 @@ def ring_gap(image: np.ndarray, new: np.ndarray, covered: np.ndarray, width: int
 
 def seam_figures(renders: list[dict]) -> dict:
     """Image-space seam figures over all close-up renders (see the module docstring)."""
-    de, de_orig, gaps = [], [], []
+    de, de_orig, gaps, gaps_orig = [], [], [], []
     for r in renders:
         (ra, ca), (rb, cb) = seam_pixel_pairs(r["new"], r["covered"], r["depth"])
         if len(ra):
@@ -96,17 +116,24 @@ def seam_figures(renders: list[dict]) -> dict:
             de.append(delta_e2000(lab_after[ra, ca], lab_after[rb, cb]))
             both = r["covered_before"][ra, ca] & r["covered_before"][rb, cb]
             de_orig.append(delta_e2000(lab_before[ra, ca][both], lab_before[rb, cb][both]))
-        gaps.append(ring_gap(r["after"], r["new"], r["covered"]))
+        rings = seam_rings(r["new"], r["covered"], r["depth"])
+        gaps.append(ring_gap(r["after"], rings))
+        # the same rings in the original's render: what the texture itself differs by there
+        gaps_orig.append(ring_gap(r["before"], tuple(ring & r["covered_before"] for ring in rings)))
     de = np.concatenate(de) if de else np.zeros(0)
     de_orig = np.concatenate(de_orig) if de_orig else np.zeros(0)
-    finite = [g for g in gaps if np.isfinite(g)]
+    finite = [k for k, g in enumerate(gaps) if np.isfinite(g)]
+    worst = max(finite, key=lambda k: abs(gaps[k])) if finite else None
+    added = [g - o for g, o in zip(gaps, gaps_orig) if np.isfinite(g) and np.isfinite(o)]
     nan = float("nan")
     return {"seam_pixel_pairs": int(len(de)),
             "seam_de_median": float(np.median(de)) if len(de) else nan,
             "seam_de_p95": float(np.percentile(de, 95)) if len(de) else nan,
             "seam_de_original_median": float(np.median(de_orig)) if len(de_orig) else nan,
             "seam_de_original_p95": float(np.percentile(de_orig, 95)) if len(de_orig) else nan,
-            "ring_gap": max(finite, key=abs) if finite else nan}
+            "ring_gap": gaps[worst] if worst is not None else nan,
+            "ring_gap_original": gaps_orig[worst] if worst is not None else nan,
+            "ring_gap_added": max(added, key=abs) if added else nan}
 
 
 def delta_e_map(after: np.ndarray, before: np.ndarray, covered: np.ndarray, top: float = 10.0) -> np.ndarray:

@@ -238,3 +238,36 @@ def test_compare_judges_two_runs_on_the_cases_both_measured():
     m = result["metrics"]["geometry.band_normal_p95"]
     assert m["before"]["median"] == 20.0 and m["after"]["median"] == 10.0
     assert "| band normal dev p95 (deg) | 20 | 10 |" in compare_table(result)
+
+
+def test_ring_gap_reads_the_seam_not_the_silhouette_or_the_texture():
+    """A disc of new surface: its lower half meets the old surface (same depth: a seam), its upper
+    half is a silhouette over a farther surface. The rings follow the seam only, and the gap the
+    texture had there before the edit is taken off."""
+    from cm_mitsuba.texture_seam import seam_figures, seam_rings
+
+    n = 96
+    y, x = np.mgrid[:n, :n]
+    new = (x - 48) ** 2 + (y - 48) ** 2 < 20 ** 2
+    depth = np.where(new | (y >= 48), 1.0, 3.0)           # behind the disc's upper half: far away
+    covered = np.ones((n, n), bool)
+    ring_in, ring_out = seam_rings(new, covered, depth)
+    assert ring_in.any() and ring_out.any()
+    assert (y[ring_in] >= 44).all() and (y[ring_out] >= 44).all()     # the seam half only
+    grey = lambda v: np.full((n, n, 3), v, np.float32)   # noqa: E731
+    # the farther surface is dark (a silhouette's contrast), the seam itself invisible
+    after = np.where((depth == 3.0)[..., None], grey(0.05), grey(0.5))
+    fig = seam_figures([{"after": after, "before": grey(0.5), "new": new, "covered": covered, "depth": depth,
+                         "covered_before": covered}])
+    assert abs(fig["ring_gap"]) < 1e-6 and abs(fig["ring_gap_added"]) < 1e-6
+    # a texture whose two sides already differed: the gap is there before and after, nothing added
+    patterned = np.where(new[..., None], grey(0.3), grey(0.6))
+    fig = seam_figures([{"after": patterned, "before": patterned, "new": new, "covered": covered, "depth": depth,
+                         "covered_before": covered}])
+    assert fig["ring_gap"] < -10 and fig["ring_gap_original"] == pytest.approx(fig["ring_gap"])
+    assert abs(fig["ring_gap_added"]) < 1e-6
+    # a dark halo the edit made inside the seam: added in full
+    halo = np.where(new[..., None], grey(0.3), grey(0.6))
+    fig = seam_figures([{"after": halo, "before": grey(0.6), "new": new, "covered": covered, "depth": depth,
+                         "covered_before": covered}])
+    assert fig["ring_gap_added"] < -10

@@ -39,7 +39,10 @@ around the seam, and texture look-ups):
   pixel pairs in the original's render (what the texture itself varies by there). Renders
   take 256 samples per pixel: at 32 the Monte Carlo noise alone is ~3.5 between neighbours.
 * ``ring_gap``: rendered L* of the ring 1-4 px inside the new region minus the ring 1-4 px
-  outside it (the largest magnitude over the views).
+  outside it, along the part of the boundary that is a seam on the surface (not the new
+  part's silhouette over what lies behind it), the largest magnitude over the views;
+  ``ring_gap_original``: the same rings in the original's render (the texture's own
+  difference there); ``ring_gap_added``: their difference, the largest over the views.
 * ``on_original_de_median`` / ``_p95``: where new surface still lies on M_o, CIEDE2000
   between the new material's base colour and M_o's texture at the same points.
 * ``detail_kept``: share of M_e's lightness detail the inserted part's colours keep.

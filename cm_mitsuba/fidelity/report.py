@@ -39,6 +39,8 @@ HEADLINE = (
     ("texture.seam_de_original_median", "same pixel pairs on M_o, median", "info"),
     ("texture.seam_de_original_p95", "same pixel pairs on M_o, p95", "info"),
     ("texture.ring_gap", "ring L* gap", "abs"),
+    ("texture.ring_gap_original", "same rings on M_o", "info"),
+    ("texture.ring_gap_added", "ring L* gap the edit added", "abs"),
     ("texture.on_original_de_median", "dE00 to M_o where on M_o, median", "high"),
     ("texture.on_original_de_p95", "dE00 to M_o where on M_o, p95", "high"),
     ("texture.detail_kept", "detail kept", "low"),
