@@ -359,10 +359,16 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
     h_op, inv_2h, gamma_op = (dr.opaque(mi.Float, x) for x in (h, 1.0 / (2 * h), gamma))
 
     # ------------------------------------------------------------- seam band
-    dist, nearest = cKDTree(p_pr).query(p_new)
-    band = np.flatnonzero(dist < delta)
+    # The boundary is where the colours become free: the preserved samples and the new samples
+    # that keep their colours (freedom 0: new surface on M_o keeps M_o's texture) are the fixed
+    # colours the free ones must meet. Measured from the preserved samples alone, the part's
+    # foot lay a band's width away, and it met M_o's surface 5-9 L* darker (albedo, in renders).
+    fixed = free == 0
+    anchor_p, anchor_c = np.vstack([p_pr, p_new[fixed]]), np.vstack([c_pr, c_new[fixed]])
+    dist, nearest = cKDTree(anchor_p).query(p_new)
+    band = np.flatnonzero((dist < delta) & ~fixed)
     band_w = boundary_weights(dist[band], delta)
-    band_target = c_pr[nearest[band]]
+    band_target = anchor_c[nearest[band]]
     use_boundary = cfg.theta_boundary > 0 and len(band) > 0
 
     # ----------------------------------------------------------- optimisation

@@ -40,7 +40,7 @@ def closeup_views(seam: np.ndarray, vertices: np.ndarray, faces: np.ndarray, vie
 
 def render_closeups(parts: dict[str, TexturedMesh], original: TexturedMesh, views, spp: int = 32) -> list[dict]:
     """Per view: sRGB renders of the result and of M_o, the new-region label, coverage and depth."""
-    from .render import mitsuba_mesh, render_mesh_pass, render_pbr
+    from .render import mitsuba_mesh, render_mesh_passes, render_pbr
 
     names = [n for n in ("preserved", "new") if n in parts]
     offsets = np.cumsum([0] + [len(parts[n].vertices) for n in names])
@@ -49,14 +49,28 @@ def render_closeups(parts: dict[str, TexturedMesh], original: TexturedMesh, view
     is_new = np.concatenate([np.full(len(parts[n].faces), float(n == "new")) for n in names])
     meshes, before = [mitsuba_mesh(parts[n]) for n in names], mitsuba_mesh(original)
     out = []
-    for view in views:
-        label = render_mesh_pass(v, f, view, face_mask=is_new, spp=1)
-        orig = render_mesh_pass(original.vertices, original.faces, view, spp=1)
-        out.append({"after": to_srgb(render_pbr(meshes, view, spp=spp)["rgb"]),
-                    "before": to_srgb(render_pbr(before, view, spp=spp)["rgb"]),
+    for view, label, orig in zip(views, render_mesh_passes(v, f, views, face_mask=is_new, spp=1),
+                                 render_mesh_passes(original.vertices, original.faces, views, spp=1)):
+        after, shown = render_pbr(meshes, view, spp=spp), render_pbr(before, view, spp=spp)
+        out.append({"after": to_srgb(after["rgb"]), "before": to_srgb(shown["rgb"]),
+                    "after_albedo": to_srgb(after["albedo"]), "before_albedo": to_srgb(shown["albedo"]),
                     "new": label["mask"][..., 0] > 0.5, "covered": label["coverage"][..., 0] > 0.5,
-                    "depth": label["depth"][..., 0], "covered_before": orig["coverage"][..., 0] > 0.5})
+                    "depth": label["depth"][..., 0], "covered_before": orig["coverage"][..., 0] > 0.5,
+                    "depth_before": orig["depth"][..., 0]})
     return out
+
+
+#: The result's surface is M_o's at a pixel where its depth is within this share of M_o's there
+#: (about 0.002 of the diagonal at the close-ups' distance: ``fuse_texture``'s ``on_original``)
+ON_ORIGINAL_DEPTH = 0.005
+
+
+def departed(render: dict, tol: float = ON_ORIGINAL_DEPTH) -> np.ndarray:
+    """(H,W) bool: pixels where the result's surface is not M_o's (the inserted part, the re-made
+    surface off M_o): where the new material's colours take over from M_o's texture."""
+    same = render["covered_before"] & (np.abs(render["depth"] - render["depth_before"])
+                                       < tol * np.maximum(render["depth_before"], 1e-12))
+    return render["covered"] & ~same
 
 
 def seam_pixel_pairs(new: np.ndarray, covered: np.ndarray, depth: np.ndarray, tol: float = 0.01):
@@ -106,34 +120,56 @@ def ring_gap(image: np.ndarray, rings: tuple[np.ndarray, np.ndarray]) -> float:
     return float(lightness[ring_in].mean() - lightness[ring_out].mean())
 
 
-def seam_figures(renders: list[dict]) -> dict:
-    """Image-space seam figures over all close-up renders (see the module docstring)."""
+def _largest(values: list[float]) -> float:
+    finite = [x for x in values if np.isfinite(x)]
+    return max(finite, key=abs) if finite else float("nan")
+
+
+def _boundary_figures(renders: list[dict], inside, image: str) -> dict:
+    """Across the boundary of ``inside(render)`` in the ``image`` renders: CIEDE2000 of adjacent
+    pixel pairs (after, and the same pairs before), and per view the ring gap after, before and
+    added (the largest magnitude over the views; ``ring_gap_original`` is the worst view's)."""
     de, de_orig, gaps, gaps_orig = [], [], [], []
     for r in renders:
-        (ra, ca), (rb, cb) = seam_pixel_pairs(r["new"], r["covered"], r["depth"])
+        mask = inside(r)
+        after, before = r[image], r[image.replace("after", "before")]
+        (ra, ca), (rb, cb) = seam_pixel_pairs(mask, r["covered"], r["depth"])
         if len(ra):
-            lab_after, lab_before = lab_from_srgb(r["after"]), lab_from_srgb(r["before"])
+            lab_after, lab_before = lab_from_srgb(after), lab_from_srgb(before)
             de.append(delta_e2000(lab_after[ra, ca], lab_after[rb, cb]))
             both = r["covered_before"][ra, ca] & r["covered_before"][rb, cb]
             de_orig.append(delta_e2000(lab_before[ra, ca][both], lab_before[rb, cb][both]))
-        rings = seam_rings(r["new"], r["covered"], r["depth"])
-        gaps.append(ring_gap(r["after"], rings))
+        rings = seam_rings(mask, r["covered"], r["depth"])
+        gaps.append(ring_gap(after, rings))
         # the same rings in the original's render: what the texture itself differs by there
-        gaps_orig.append(ring_gap(r["before"], tuple(ring & r["covered_before"] for ring in rings)))
+        gaps_orig.append(ring_gap(before, tuple(ring & r["covered_before"] for ring in rings)))
     de = np.concatenate(de) if de else np.zeros(0)
     de_orig = np.concatenate(de_orig) if de_orig else np.zeros(0)
-    finite = [k for k, g in enumerate(gaps) if np.isfinite(g)]
-    worst = max(finite, key=lambda k: abs(gaps[k])) if finite else None
-    added = [g - o for g, o in zip(gaps, gaps_orig) if np.isfinite(g) and np.isfinite(o)]
+    worst = [k for k, g in enumerate(gaps) if np.isfinite(g) and abs(g) == abs(_largest(gaps))]
     nan = float("nan")
-    return {"seam_pixel_pairs": int(len(de)),
-            "seam_de_median": float(np.median(de)) if len(de) else nan,
-            "seam_de_p95": float(np.percentile(de, 95)) if len(de) else nan,
-            "seam_de_original_median": float(np.median(de_orig)) if len(de_orig) else nan,
-            "seam_de_original_p95": float(np.percentile(de_orig, 95)) if len(de_orig) else nan,
-            "ring_gap": gaps[worst] if worst is not None else nan,
-            "ring_gap_original": gaps_orig[worst] if worst is not None else nan,
-            "ring_gap_added": max(added, key=abs) if added else nan}
+    return {"pixel_pairs": int(len(de)),
+            "de_median": float(np.median(de)) if len(de) else nan,
+            "de_p95": float(np.percentile(de, 95)) if len(de) else nan,
+            "de_original_median": float(np.median(de_orig)) if len(de_orig) else nan,
+            "de_original_p95": float(np.percentile(de_orig, 95)) if len(de_orig) else nan,
+            "ring_gap": gaps[worst[0]] if worst else nan,
+            "ring_gap_original": gaps_orig[worst[0]] if worst else nan,
+            "ring_gap_added": _largest([g - o for g, o in zip(gaps, gaps_orig)])}
+
+
+def seam_figures(renders: list[dict]) -> dict:
+    """Image-space seam figures over all close-up renders (see the module docstring): across the
+    preserved/new material boundary (``seam_*``, ``ring_gap*``), and across the foot where the
+    surface leaves M_o (``foot_*``), shaded and, for the foot, as albedo (the material alone)."""
+    seam = _boundary_figures(renders, lambda r: r["new"], "after")
+    foot = _boundary_figures(renders, departed, "after")
+    albedo = _boundary_figures(renders, departed, "after_albedo")
+    out = {"seam_pixel_pairs": seam["pixel_pairs"]}
+    out.update({f"seam_{k}": seam[k] for k in ("de_median", "de_p95", "de_original_median", "de_original_p95")})
+    out.update({k: seam[k] for k in ("ring_gap", "ring_gap_original", "ring_gap_added")})
+    out.update({f"foot_{k}": foot[k] for k in ("pixel_pairs", "de_median", "de_p95", "ring_gap_added")})
+    out.update({f"foot_albedo_{k}": albedo[k] for k in ("de_median", "de_p95", "ring_gap", "ring_gap_added")})
+    return out
 
 
 def delta_e_map(after: np.ndarray, before: np.ndarray, covered: np.ndarray, top: float = 10.0) -> np.ndarray:

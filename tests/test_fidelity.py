@@ -255,19 +255,43 @@ def test_ring_gap_reads_the_seam_not_the_silhouette_or_the_texture():
     assert ring_in.any() and ring_out.any()
     assert (y[ring_in] >= 44).all() and (y[ring_out] >= 44).all()     # the seam half only
     grey = lambda v: np.full((n, n, 3), v, np.float32)   # noqa: E731
+    flat = {"after_albedo": grey(0.5), "before_albedo": grey(0.5), "depth_before": depth}
     # the farther surface is dark (a silhouette's contrast), the seam itself invisible
     after = np.where((depth == 3.0)[..., None], grey(0.05), grey(0.5))
     fig = seam_figures([{"after": after, "before": grey(0.5), "new": new, "covered": covered, "depth": depth,
-                         "covered_before": covered}])
+                         "covered_before": covered, **flat}])
     assert abs(fig["ring_gap"]) < 1e-6 and abs(fig["ring_gap_added"]) < 1e-6
     # a texture whose two sides already differed: the gap is there before and after, nothing added
     patterned = np.where(new[..., None], grey(0.3), grey(0.6))
     fig = seam_figures([{"after": patterned, "before": patterned, "new": new, "covered": covered, "depth": depth,
-                         "covered_before": covered}])
+                         "covered_before": covered, **flat}])
     assert fig["ring_gap"] < -10 and fig["ring_gap_original"] == pytest.approx(fig["ring_gap"])
     assert abs(fig["ring_gap_added"]) < 1e-6
     # a dark halo the edit made inside the seam: added in full
     halo = np.where(new[..., None], grey(0.3), grey(0.6))
     fig = seam_figures([{"after": halo, "before": grey(0.6), "new": new, "covered": covered, "depth": depth,
-                         "covered_before": covered}])
+                         "covered_before": covered, **flat}])
     assert fig["ring_gap_added"] < -10
+
+
+def test_foot_figures_read_where_the_surface_leaves_the_original():
+    """Where the result's surface is not M_o's (a part standing on it, nearer the camera), the foot
+    figures measure across that line; a darker foot shows in albedo, a uniform result does not."""
+    from cm_mitsuba.texture_seam import departed, seam_figures
+
+    n = 96
+    y, x = np.mgrid[:n, :n]
+    part = (x - 48) ** 2 + (y - 48) ** 2 < 20 ** 2
+    depth_before = np.full((n, n), 2.0)
+    depth = np.where(part, 2.0 - 0.02 * np.clip(20 - np.sqrt((x - 48) ** 2 + (y - 48) ** 2), 0, None) / 20, 2.0)
+    covered = np.ones((n, n), bool)
+    grey = lambda v: np.full((n, n, 3), v, np.float32)   # noqa: E731
+    render = {"new": part, "covered": covered, "depth": depth, "covered_before": covered,
+              "depth_before": depth_before, "after": grey(0.5), "before": grey(0.5),
+              "after_albedo": grey(0.5), "before_albedo": grey(0.5)}
+    off = departed(render)
+    assert off.any() and not off[~part].any() and off.sum() < part.sum()   # the part, not its rim on M_o
+    assert abs(seam_figures([render])["foot_albedo_ring_gap_added"]) < 1e-6
+    dark = np.where(off[..., None], grey(0.25), grey(0.5))      # the part darker from its foot on
+    fig = seam_figures([dict(render, after_albedo=dark, after=dark)])
+    assert fig["foot_albedo_ring_gap_added"] < -10 and fig["foot_pixel_pairs"] > 0

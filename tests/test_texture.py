@@ -174,3 +174,22 @@ def test_bad_config_is_rejected(setting, match):
 def test_unknown_override_is_rejected(case):
     with pytest.raises(TextureInputError, match="unknown setting"):
         harmonize_texture(case["new_points"], case["new_colors"], case["pr_points"], case["pr_colors"], iters=5)
+
+
+def test_new_surface_that_keeps_its_colours_is_the_boundary_the_free_part_meets():
+    """A strip of new surface: its first 40% keeps the original's grey (freedom 0, as new surface on
+    M_o does), the rest is a dark part that may change; the preserved surface lies beyond the
+    grey strip, farther than the seam band reaches. The free part's foot must meet the grey it
+    borders, not only the far preserved surface."""
+    rng = np.random.default_rng(3)
+    p_new = np.column_stack([rng.random(3000), 0.3 * rng.random(3000), np.zeros(3000)])
+    fixed = p_new[:, 0] < 0.4
+    c_new = np.where(fixed[:, None], 0.5, 0.2) + np.zeros((3000, 3))
+    p_pr = np.column_stack([-0.6 - 0.3 * rng.random(2000), 0.3 * rng.random(2000), np.zeros(2000)])
+    c_pr = np.full((2000, 3), 0.5)
+    # (no distribution term: matching the palette would lighten the whole part whatever the boundary)
+    res = harmonize_texture(p_new, c_new, p_pr, c_pr, iterations=STEPS, freedom=(~fixed).astype(float),
+                            w_distribution=0.0)
+    assert np.array_equal(res.colors[fixed], c_new[fixed])                        # fixed stays fixed
+    foot = (p_new[:, 0] > 0.4) & (p_new[:, 0] < 0.45)
+    assert abs(res.colors[foot].mean() - 0.5) < 0.1                                # meets the grey

@@ -43,6 +43,11 @@ around the seam, and texture look-ups):
   part's silhouette over what lies behind it), the largest magnitude over the views;
   ``ring_gap_original``: the same rings in the original's render (the texture's own
   difference there); ``ring_gap_added``: their difference, the largest over the views.
+* ``foot_*``: the same figures across the line where the result's surface leaves M_o's
+  (:func:`~cm_mitsuba.texture_seam.departed`: the foot of an inserted part, where the new
+  colours take over from M_o's texture; the material boundary above lies on M_o, where the
+  texture is M_o's by construction), shaded and as ``foot_albedo_*``, the base colour alone
+  (lighting and the part's own shadow left out).
 * ``on_original_de_median`` / ``_p95``: where new surface still lies on M_o, CIEDE2000
   between the new material's base colour and M_o's texture at the same points.
 * ``detail_kept``: share of M_e's lightness detail the inserted part's colours keep.
