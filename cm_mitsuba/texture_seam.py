@@ -9,7 +9,10 @@ a label pass says which pixels show the new material. From these:
   render, and the L* gap between rings just inside and just outside the new region along
   that boundary (:func:`seam_rings`), in the result's render and in the original's: on a
   patterned texture the rings differ by several L* with no edit at all (spot's patches: -9.9),
-  so ``ring_gap_added``, their difference, is what the edit changed;
+  so ``ring_gap_added``, their difference, is what the edit changed; and the same figures
+  across the part's foot, where the result's surface leaves M_o (:func:`departed`: where the
+  new colours take over from M_o's texture), shaded and as albedo (``foot_albedo_*``, the
+  material alone: the part's shadow and shading left out). ``docs/texture_seam.md`` says why;
 * :func:`delta_e_map`: a per-pixel CIEDE2000 map of the result against the original.
 
 The texture stage reports these for every edit, ``cm-mitsuba metrics`` for a GLB, and the
