@@ -148,15 +148,16 @@ def _boundary_figures(renders: list[dict], inside, image: str) -> dict:
         gaps_orig.append(ring_gap(before, tuple(ring & r["covered_before"] for ring in rings)))
     de = np.concatenate(de) if de else np.zeros(0)
     de_orig = np.concatenate(de_orig) if de_orig else np.zeros(0)
-    worst = [k for k, g in enumerate(gaps) if np.isfinite(g) and abs(g) == abs(_largest(gaps))]
+    finite = [k for k, g in enumerate(gaps) if np.isfinite(g)]
+    worst = max(finite, key=lambda k: abs(gaps[k])) if finite else None
     nan = float("nan")
     return {"pixel_pairs": int(len(de)),
             "de_median": float(np.median(de)) if len(de) else nan,
             "de_p95": float(np.percentile(de, 95)) if len(de) else nan,
             "de_original_median": float(np.median(de_orig)) if len(de_orig) else nan,
             "de_original_p95": float(np.percentile(de_orig, 95)) if len(de_orig) else nan,
-            "ring_gap": gaps[worst[0]] if worst else nan,
-            "ring_gap_original": gaps_orig[worst[0]] if worst else nan,
+            "ring_gap": gaps[worst] if worst is not None else nan,
+            "ring_gap_original": gaps_orig[worst] if worst is not None else nan,
             "ring_gap_added": _largest([g - o for g, o in zip(gaps, gaps_orig)])}
 
 
