@@ -173,7 +173,7 @@ def load_mesh(path: str | os.PathLike):
     if len(parts) > 1:
         merged = TexturedMesh(*_merge_parts(parts))
     else:
-        merged = _textured(parts[0])
+        merged = _textured(parts[0], stored_normals=path.suffix.lower() in (".glb", ".gltf"))
     if len(merged.faces) == 0:
         raise InputError(f"{path} holds a mesh with no faces; export the object as a triangle mesh")
     if not np.isfinite(merged.vertices).all():
@@ -191,7 +191,8 @@ def load_glb_parts(path: str | os.PathLike) -> dict:
         scene = trimesh.load(str(path), process=False, force="scene")
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise InputError(f"cannot read glTF {path}: {exc}") from None
-    return {name: _textured(g) for name, g in scene.geometry.items() if len(getattr(g, "faces", ()))}
+    return {name: _textured(g, stored_normals=True) for name, g in scene.geometry.items()
+            if len(getattr(g, "faces", ()))}
 
 
 def _mesh_parts(loaded) -> list:
@@ -212,9 +213,10 @@ def _merge_parts(parts) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _textured(mesh):
+def _textured(mesh, stored_normals: bool = False):
     """A trimesh mesh as a TexturedMesh, its material read by glTF's rules where it has one:
-    base colour = texture (sRGB) x baseColorFactor (linear), factors default to 1.0."""
+    base colour = texture (sRGB) x baseColorFactor (linear), factors default to 1.0; with
+    ``stored_normals`` (a glTF file), the file's normals where it has them."""
     from .color import to_linear, to_srgb
     from .objects import TexturedMesh
 
@@ -245,7 +247,11 @@ def _textured(mesh):
     if uv is not None and len(uv) != len(v):
         uv = None
     keep_uv = texture is not None or metallic_roughness is not None
-    return TexturedMesh(v, f, uv=uv if keep_uv else None, texture=texture, vertex_colors=colors,
+    # The file's own normals (trimesh caches them at load; it computes them only when asked):
+    # a part of a GLB shades as the whole mesh did, not as a mesh with a border at its seam.
+    normals = np.asarray(mesh.vertex_normals, np.float64) if stored_normals and "vertex_normals" in mesh._cache \
+        else None
+    return TexturedMesh(v, f, uv=uv if keep_uv else None, texture=texture, vertex_colors=colors, normals=normals,
                         roughness=roughness if roughness is not None else (1.0 if gltf else 0.6),
                         metallic=metallic if metallic is not None else (1.0 if gltf else 0.0),
                         metallic_roughness=metallic_roughness)

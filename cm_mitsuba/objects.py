@@ -30,6 +30,10 @@ class TexturedMesh:
     ``metallic``         scalar metallic factor (glTF ``metallicFactor``), default 0.
     ``metallic_roughness`` (H,W,3) float32 glTF metallic-roughness image (G = roughness,
                          B = metallic, multiplied by the factors), or ``None``.
+    ``normals``          (V,3) float64 shading normals as stored in the file (glTF
+                         ``NORMAL``), or ``None``: renders use smooth normals of the mesh.
+                         A part of a GLB carries them so that the shading is continuous
+                         where it meets the other parts, as in a glTF viewer.
     ===================  ================================================================
 
     Arrays are copied on construction, so the caller's arrays are never aliased.
@@ -44,6 +48,7 @@ class TexturedMesh:
     roughness: float = 0.6
     metallic: float = 0.0
     metallic_roughness: np.ndarray | None = None
+    normals: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.array(self.vertices, dtype=np.float64).reshape(-1, 3)
@@ -67,6 +72,10 @@ class TexturedMesh:
             self.metallic_roughness = np.array(self.metallic_roughness, dtype=np.float32)
             if self.metallic_roughness.ndim != 3 or self.metallic_roughness.shape[2] != 3:
                 raise ValueError(f"metallic_roughness must be (H,W,3), got {self.metallic_roughness.shape}")
+        if self.normals is not None:
+            self.normals = np.array(self.normals, dtype=np.float64).reshape(-1, 3)
+            if len(self.normals) != len(self.vertices) or not np.isfinite(self.normals).all():
+                raise ValueError(f"normals must be ({len(self.vertices)}, 3) finite values, one per vertex")
         self.roughness, self.metallic = float(self.roughness), float(self.metallic)
 
     def per_vertex_uv(self, with_index: bool = False) -> tuple[np.ndarray, ...]:

@@ -68,10 +68,14 @@ def mitsuba_mesh(mesh: TexturedMesh, face_attributes: dict[str, np.ndarray] | No
         colors = {"color": to_linear(mesh.vertex_colors[copied])}
     bsdf = mi.load_dict({"type": "principled", "base_color": base_color_texture(mesh),
                          **metallic_roughness_inputs(mesh)})
-    # Normals from the welded geometry so UV seams do not show as shading creases.
-    n = vertex_normals(mesh.vertices, mesh.faces)
-    if len(v) != len(mesh.vertices):
-        n = _normals_for_split(mesh, v)
+    # The file's normals where it has them (a GLB part shades continuously into the next part);
+    # else from the welded geometry, so UV seams do not show as shading creases.
+    if mesh.normals is not None:
+        n = mesh.normals[copied]
+    else:
+        n = vertex_normals(mesh.vertices, mesh.faces)
+        if len(v) != len(mesh.vertices):
+            n = _normals_for_split(mesh, v)
     return to_mitsuba(v, f, vertex_normals=n, uv=uv, vertex_attributes=colors,
                       face_attributes=face_attributes, bsdf=bsdf)
 
@@ -133,13 +137,18 @@ def render_mesh_passes(vertices: np.ndarray, faces: np.ndarray, views, face_mask
     return out
 
 
-def ray_cast(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray):
-    """First hits (N,3) of rays on a mesh and a (N,) bool of which rays hit."""
+def ray_cast(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray,
+             return_faces: bool = False):
+    """First hits (N,3) of rays on a mesh and a (N,) bool of which rays hit; with
+    ``return_faces``, also the (N,) index of the face hit (-1 for a miss)."""
     scene = mi.load_dict({"type": "scene", "mesh": to_mitsuba(vertices, faces)})
     o, d = origins.astype(np.float32), directions.astype(np.float32)
     si = scene.ray_intersect(mi.Ray3f(mi.Point3f(o[:, 0], o[:, 1], o[:, 2]), mi.Vector3f(d[:, 0], d[:, 1], d[:, 2])))
     hit = np.array(si.is_valid(), bool).reshape(-1)
-    return np.array(si.p, np.float64).reshape(3, -1).T, hit
+    points = np.array(si.p, np.float64).reshape(3, -1).T
+    if not return_faces:
+        return points, hit
+    return points, hit, np.where(hit, np.array(si.prim_index, np.int64).reshape(-1), -1)
 
 
 def normal_to_rgb(normal: np.ndarray, coverage: np.ndarray | None = None) -> np.ndarray:

@@ -58,3 +58,42 @@ def test_mesh_round_trip_is_bit_exact(tmp_path):
     for suffix in (".ply", ".obj"):
         back = load_mesh(write_mesh(tmp_path / f"m{suffix}", v, f))
         assert np.array_equal(back.vertices, v) and np.array_equal(back.faces, f)
+
+
+def test_glb_parts_shade_like_the_whole_mesh(tmp_path):
+    """A GLB split into parts keeps its stored normals on read-back, so the package's render of
+    the parts shows no crease at their border (as a glTF viewer, which uses the file's normals)."""
+    import dataclasses
+
+    import trimesh
+
+    from cm_mitsuba.cameras import look_from
+    from cm_mitsuba.io import load_glb_parts
+    from cm_mitsuba.mesh import vertex_normals
+    from cm_mitsuba.objects import sphere
+    from cm_mitsuba.render import mitsuba_mesh, render_pbr
+
+    whole = sphere(3)
+    normals = vertex_normals(whole.vertices, whole.faces)
+    side = whole.vertices[whole.faces].mean(axis=1)[:, 0] > 0
+    scene = trimesh.Scene()
+    for name, keep in (("left", ~side), ("right", side)):
+        used, faces = np.unique(whole.faces[keep], return_inverse=True)
+        scene.add_geometry(trimesh.Trimesh(whole.vertices[used], faces.reshape(-1, 3), vertex_normals=normals[used],
+                                           process=False), geom_name=name)
+    path = tmp_path / "parts.glb"
+    path.write_bytes(scene.export(file_type="glb", include_normals=True))
+    parts = load_glb_parts(path)
+    assert all(p.normals is not None for p in parts.values())
+    view = look_from(whole.vertices, (0.0, 0.3, 1.0), resolution=64)
+    want = render_pbr(mitsuba_mesh(whole), view, spp=8)["rgb"]
+    got = render_pbr([mitsuba_mesh(p) for p in parts.values()], view, spp=8)["rgb"]
+    assert np.abs(got - want).max() < 1e-3
+    # the parts' own normals (what read-back gave before) put a crease at the border
+    creased = render_pbr([mitsuba_mesh(dataclasses.replace(p, normals=None)) for p in parts.values()], view,
+                         spp=8)["rgb"]
+    assert np.abs(creased - want).max() > 0.01
+    # a file without normals reads back without them (renders then use smooth normals)
+    bare = tmp_path / "bare.glb"
+    bare.write_bytes(trimesh.Scene(trimesh.creation.box()).export(file_type="glb", include_normals=False))
+    assert all(p.normals is None for p in load_glb_parts(bare).values())
