@@ -146,6 +146,19 @@ def look_from(points: np.ndarray, direction, fov: float = 40.0, fill: float = 0.
                 view.crop, view.near_clip, view.far_clip)
 
 
+def camera_rays(view: View, pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World ray origins and unit directions (N,3) through pixel positions (x right, y down;
+    pixel (i, j) is centred at (i + 0.5, j + 0.5)); ``None``: every pixel's centre, row by row."""
+    if pixels is None:
+        y, x = np.mgrid[:view.height, :view.width]
+        pixels = np.stack([x.ravel(), y.ravel()], axis=1)
+    px = np.asarray(pixels, np.float64).reshape(-1, 2)
+    film = mi.Point2f(((px[:, 0] + 0.5) / view.width).astype(np.float32),
+                      ((px[:, 1] + 0.5) / view.height).astype(np.float32))
+    ray, _ = view.sensor().sample_ray(0.0, 0.5, film, mi.Point2f(0.5, 0.5))
+    return np.array(ray.o, np.float64).reshape(3, -1).T, np.array(ray.d, np.float64).reshape(3, -1).T
+
+
 def sensors(views: list[View], spp: int = 1) -> list[mi.Sensor]:
     """Mitsuba sensors for a list of views."""
     return [v.sensor(spp) for v in views]

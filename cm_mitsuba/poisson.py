@@ -30,6 +30,7 @@ import drjit as dr
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
+from scipy.sparse.csgraph import connected_components
 from drjit.llvm import Bool, Float, Float64, Int32, UInt8, UInt32
 
 from .errors import BadInput
@@ -582,9 +583,80 @@ def _sublattice_rhs(crop: _Crop, fine: _Level, mixed: bool) -> list:
     return out
 
 
+def _linked_solve(t: np.ndarray, s: np.ndarray, m: np.ndarray, right: np.ndarray, down: np.ndarray,
+                  mixed: bool) -> np.ndarray:
+    """``s + c`` on the mask, where the correction ``c`` solves the linked-neighbour problem
+    (:func:`poisson_blend`'s ``links``) in float64 with a sparse LU: (h, w, C)."""
+    h, w, channels = t.shape
+    inside = m.ravel()
+    cells = np.flatnonzero(inside)
+    index = -np.ones(h * w, np.int64)
+    index[cells] = np.arange(cells.size)
+    tt, ss = t.reshape(-1, channels).astype(np.float64), s.reshape(-1, channels).astype(np.float64)
+    degree = np.zeros(cells.size)
+    rhs = np.zeros((cells.size, channels))
+    anchored = np.zeros(cells.size, bool)
+    rows, cols = [], []
+    for step, link in ((1, right), (w, down)):
+        full = np.zeros((h, w), bool)
+        full[:link.shape[0], :link.shape[1]] = link
+        p = np.flatnonzero(full)
+        for a, b in ((p, p + step), (p + step, p)):      # the equation of a, its neighbour b
+            a, b = a[inside[a]], b[inside[a]]
+            ia = index[a]
+            np.add.at(degree, ia, 1.0)
+            if mixed:           # the guidance minus the source difference it replaces
+                gs, gt = ss[a] - ss[b], tt[a] - tt[b]
+                np.add.at(rhs, ia, np.where(np.abs(gt) > np.abs(gs), gt - gs, 0.0))
+            inner = inside[b]
+            rows.append(ia[inner]), cols.append(index[b[inner]])
+            outer = ~inner
+            np.add.at(rhs, ia[outer], tt[b[outer]] - ss[b[outer]])
+            anchored[ia[outer]] = True
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    graph = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(cells.size,) * 2)
+    # a part with no boundary value: pin one of its cells to zero correction (Pérez's problem
+    # fixes it only up to a constant there; zero keeps the source)
+    count, label = connected_components(graph, directed=False)
+    free = np.ones(count, bool)
+    free[label[anchored]] = False
+    pins = np.zeros(cells.size)
+    _, first = np.unique(label, return_index=True)
+    pins[first[free]] = 1.0
+    matrix = (sp.diags(degree + pins) - graph).tocsc()
+    correction = spl.splu(matrix).solve(rhs)
+    f = ss[cells] + correction
+    values = np.zeros((h * w, channels))
+    values[cells] = f
+    return values.reshape(h, w, channels)
+
+
+def _compose(out: np.ndarray, crop: tuple, values: np.ndarray, m: np.ndarray, normalize: bool) -> np.ndarray:
+    """``out`` with the solved mask pixels of ``values`` (h, w, C) written into its ``crop``."""
+    if normalize:
+        length = np.linalg.norm(values, axis=-1, keepdims=True)
+        values = np.where(length > 0, values / np.maximum(length, _TINY), values)
+    region = out[crop].reshape(values.shape)
+    region[m] = values[m].astype(out.dtype)
+    out[crop] = region.reshape(out[crop].shape)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Input checks
 # ----------------------------------------------------------------------------------------------
+
+def _check_links(links, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        right, down = (np.asarray(a) for a in links)
+    except (TypeError, ValueError):
+        raise PoissonError("links must be a pair (right, down) of boolean arrays") from None
+    h, w = shape
+    if right.shape != (h, w - 1) or down.shape != (h - 1, w) or right.dtype != np.bool_ or down.dtype != np.bool_:
+        raise PoissonError(f"links must be boolean arrays of shape {(h, w - 1)} (right) and {(h - 1, w)} "
+                           f"(down) for a {h}x{w} image; got {right.dtype} {right.shape} and {down.dtype} {down.shape}")
+    return right, down
+
 
 def _check_image(name: str, image) -> np.ndarray:
     a = np.asarray(image)
@@ -628,7 +700,7 @@ def _check_mask(mask, shape: tuple[int, int]) -> np.ndarray:
 
 def poisson_blend(target: np.ndarray, source: np.ndarray, mask: np.ndarray,
                   mixed: bool = False, normalize: bool = False,
-                  rtol: float = 1e-6) -> np.ndarray:
+                  rtol: float = 1e-6, links: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Seamlessly clone ``source`` into ``target`` inside ``mask`` (Γ in CraftMesh, Eq. 1).
 
     .. list-table::
@@ -655,6 +727,14 @@ def poisson_blend(target: np.ndarray, source: np.ndarray, mask: np.ndarray,
            (peak-to-peak of target and source over the mask's bounding box). Measured: the
            bench ends at 5e-8 (512²) and 2e-7 (2048²) of the range with the default; small
            boxes (at most 48 cells across) are solved directly, to float64 round-off.
+       * - ``links``
+         - Optional ``(right, down)`` boolean arrays of shape (H, W-1) and (H-1, W): whether
+           pixel (y, x) neighbours (y, x+1), and (y+1, x). Unlinked pixels are not neighbours
+           (Neumann across the cut, as at the image border): in a render, pixels on either
+           side of an occluding contour show different surfaces, and the target behind a
+           silhouette must not pull the surface in front towards its colour. A part of the
+           mask linked to no unmasked pixel has no boundary value and keeps the source
+           (zero correction). Solved directly (float64 sparse LU) whatever the size.
 
     Returns a new array of dtype ``result_type(target, source)``; outside the mask it equals
     ``target`` exactly. Inputs are never modified. Raises :class:`PoissonError` on bad input,
@@ -682,6 +762,12 @@ def poisson_blend(target: np.ndarray, source: np.ndarray, mask: np.ndarray,
     _check_finite("source", sc)
     h, w = mb.shape
     channels = 1 if t.ndim == 2 else t.shape[2]
+
+    if links is not None:
+        right, down = _check_links(links, m.shape)
+        values = _linked_solve(tc.reshape(h, w, channels), sc.reshape(h, w, channels), mb,
+                               right[y0:y1, x0:x1 - 1], down[y0:y1 - 1, x0:x1], mixed)
+        return _compose(out, crop, values, mb, normalize)
 
     yy, xx = np.ogrid[y0 - 1:y1 + 1, x0 - 1:x1 + 1]
     framed = (yy >= 0) & (yy < m.shape[0]) & (xx >= 0) & (xx < m.shape[1])

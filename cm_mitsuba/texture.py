@@ -196,6 +196,9 @@ class HarmonizationConfig:
     w_distribution   Weight of L_distribution (1; 0 disables).
     theta_grad       theta_1, weight of L_grad (0 disables).
     theta_boundary   theta_2, weight of L_boundary (0 disables).
+    theta_image      Weight of L_image, the rendered passes against their Γ-blended
+                     targets (:mod:`cm_mitsuba.texture_targets`; 0 or no targets disables).
+    image_batch      Target pixels per step for L_image (1024).
     sigma            KDE bandwidth in loss-space units (Lab/100 or RGB).
     space            ``"lab"`` (CIELAB / 100) or ``"rgb"`` for L_distribution.
     kde_queries      ``"both"``: compare the densities at new and preserved colours;
@@ -218,6 +221,8 @@ class HarmonizationConfig:
     w_distribution: float = 1.0
     theta_grad: float = 80.0
     theta_boundary: float = 100.0
+    theta_image: float = 0.0
+    image_batch: int = 1024
     sigma: float = 0.1
     space: str = "lab"
     kde_queries: str = "both"
@@ -231,14 +236,14 @@ class HarmonizationConfig:
     log_every: int = 50
 
     def __post_init__(self):
-        for name in ("iterations", "batch", "pr_batch", "boundary_batch", "log_every"):
+        for name in ("iterations", "batch", "pr_batch", "boundary_batch", "image_batch", "log_every"):
             if int(getattr(self, name)) < 1:
                 raise TextureInputError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("w_distribution", "theta_grad", "theta_boundary"):
+        for name in ("w_distribution", "theta_grad", "theta_boundary", "theta_image"):
             if not getattr(self, name) >= 0:
                 raise TextureInputError(f"{name} must be >= 0 (0 disables the term), got {getattr(self, name)}")
-        if self.w_distribution == self.theta_grad == self.theta_boundary == 0:
-            raise TextureInputError("all loss weights are 0; enable at least one of the three terms")
+        if self.w_distribution == self.theta_grad == self.theta_boundary == self.theta_image == 0:
+            raise TextureInputError("all loss weights are 0; enable at least one of the terms")
         for name in ("sigma", "gamma_scale", "delta_rel", "h_rel", "lr"):
             if not getattr(self, name) > 0:
                 raise TextureInputError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -275,6 +280,28 @@ class HarmonizationResult:
                 f"residual={self.residual!r}, seconds={self.seconds:.1f})")
 
 
+def _check_image_targets(image, channels: int):
+    """``harmonize_texture``'s ``image`` checked: (points, colors, freedom, targets), or None."""
+    if image is None:
+        return None
+    try:
+        points, colors, free, targets = image
+    except (TypeError, ValueError):
+        raise TextureInputError("image must be (points, colors, freedom, targets)") from None
+    if len(np.asarray(points)) == 0:        # no view saw new surface: no image term
+        return None
+    points = _check_array("image points", points, 3)
+    colors = _check_array("image colors", colors, channels)
+    targets = _check_array("image targets", targets, channels)
+    free = np.asarray(free, np.float64).reshape(-1)
+    if not len(points) == len(colors) == len(free) == len(targets):
+        raise TextureInputError(f"image arrays differ in length: {len(points)} points, {len(colors)} colours, "
+                                f"{len(free)} freedom weights, {len(targets)} targets")
+    if not (np.isfinite(free).all() and (free >= 0).all() and (free <= 1).all()):
+        raise TextureInputError("image freedom must be weights in [0, 1]")
+    return points, colors, free, targets
+
+
 def _floats(a: np.ndarray) -> list[mi.Float]:
     return [mi.Float(np.ascontiguousarray(a[:, c], np.float32)) for c in range(a.shape[1])]
 
@@ -288,7 +315,8 @@ def _indices(a: np.ndarray) -> mi.UInt32:
 
 
 def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=None,
-                      config: HarmonizationConfig | None = None, freedom=None, **overrides) -> HarmonizationResult:
+                      config: HarmonizationConfig | None = None, freedom=None, image=None,
+                      **overrides) -> HarmonizationResult:
     """Harmonise the colours of a new region against a preserved region.
 
     ============ ==============================================================
@@ -302,6 +330,10 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
                  sample's colour is C_init + freedom x R. 0 keeps a sample's initial
                  colour (new surface that still lies on M_o keeps M_o's texture);
                  default 1 everywhere.
+    image        optional ``(points, colors, freedom, targets)``: (P, 3) pixels' first
+                 hits on new surface, their initial colours and freedom as above,
+                 and the Γ-blended target passes there (P, C) (L_image;
+                 :func:`cm_mitsuba.texture_targets.albedo_targets`).
     ============ ==============================================================
     """
     cfg = config or HarmonizationConfig()
@@ -332,6 +364,7 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
         normals = _check_array("new_normals", new_normals, 3)
         if len(normals) != len(p_new) or np.any(np.linalg.norm(normals, axis=1) < 1e-12):
             raise TextureInputError("new_normals must be (N, 3) with one non-zero normal per new sample")
+    image_arrays = _check_image_targets(image, c_new.shape[1])
     start = time.perf_counter()
     n, channels = c_new.shape
 
@@ -389,9 +422,14 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
         dev_g0 = [_floats(grad_ori[:, k]) for k in range(k_dirs)]
         dev_band_c, dev_band_w = _floats(band_target), mi.Float(band_w.astype(np.float32))
         dr.eval(pr_loss_space, dev_p, dev_c, dev_free, dev_frames, dev_g0, dev_band_c, dev_band_w)
+        use_image = cfg.theta_image > 0 and image_arrays is not None
+        if use_image:
+            dev_image = [_floats(a) if a.ndim == 2 else mi.Float(a.astype(np.float32)) for a in image_arrays]
+            dr.eval(dev_image)
     rng = np.random.default_rng(cfg.seed)
     b = min(cfg.batch, n)
-    history: dict[str, list[float]] = {"iteration": [], "total": [], "distribution": [], "grad": [], "boundary": []}
+    history: dict[str, list[float]] = {"iteration": [], "total": [], "distribution": [], "grad": [], "boundary": [],
+                                       "image": []}
     # a bar on a terminal only (disable=None: quiet when stderr is a log)
     bar = tqdm(range(cfg.iterations), disable=None if cfg.progress else True, desc="texture", leave=False)
     interrupted = False
@@ -428,7 +466,16 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
                     w_band = dr.gather(mi.Float, dev_free, sel)
                     c_band = [c + w_band * r for c, r in zip(_take(dev_c, sel), residual.eval(*_take(dev_p, sel)))]
                     terms["boundary"] = boundary_loss(c_band, _take(dev_band_c, bsel), dr.gather(mi.Float, dev_band_w, bsel))
-                weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary}
+                if use_image:
+                    # the colour field's albedo (and PBR) passes at the target pixels: the field at their hits
+                    iidx = _indices(rng.choice(len(image_arrays[0]), min(cfg.image_batch, len(image_arrays[0])),
+                                               replace=False))
+                    i_p, i_c, i_t = (_take(a, iidx) for a in (dev_image[0], dev_image[1], dev_image[3]))
+                    i_w = dr.gather(mi.Float, dev_image[2], iidx)
+                    shown = [c + i_w * r for c, r in zip(i_c, residual.eval(*i_p))]
+                    terms["image"] = boundary_loss(shown, i_t, mi.Float(1.0))
+                weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary,
+                           "image": cfg.theta_image}
                 total = sum(weights[k] * v for k, v in terms.items())
                 dr.backward(total)
                 opt.step()
@@ -437,7 +484,7 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
                 if it % cfg.log_every == 0 or it == cfg.iterations - 1:
                     history["iteration"].append(it)
                     history["total"].append(float(total[0]))
-                    for key in ("distribution", "grad", "boundary"):
+                    for key in ("distribution", "grad", "boundary", "image"):
                         history[key].append(float(terms[key][0]) if key in terms else 0.0)
                     bar.set_postfix(loss=f"{history['total'][-1]:.4g}")
     except KeyboardInterrupt:       # keep what the field has learnt so far; the caller reports it

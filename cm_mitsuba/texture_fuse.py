@@ -19,6 +19,8 @@ from .objects import TexturedMesh
 from .texture import HarmonizationConfig, harmonize_texture
 from .texture_metrics import texture_report
 from .texture_regions import closest_surface_points, project_reference_image, texture_regions, transfer_colors
+from .texture_seam import closeup_views
+from .texture_targets import albedo_targets
 
 
 def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -39,14 +41,17 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
                  reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
                  texture_size: int = 1024, samples: int = 4000, seed: int = 0,
                  blend: float = 0.01, on_original: float = 0.002, image_projection: tuple | None = None,
-                 palette: float | None = 0.3) -> tuple[list[TexturedMesh], dict]:
+                 palette: float | None = 0.3, image_views: int = 6,
+                 image_size: int = 128) -> tuple[list[TexturedMesh], dict]:
     """Harmonise and bake M_t^new; write ``fused.glb`` and the atlas into ``out``.
 
     New surface within ``on_original`` (x diagonal) of M_o keeps M_o's texture exactly;
     beyond, M_e's colours fade in over ``blend`` and harmonisation acts with them.
     ``image_projection=(edited_image, view)`` takes the new region's initial base
     colour from the edited reference image where the camera sees it (M_e's colours
-    elsewhere), instead of from M_e alone. Returns the GLB's parts read back (for
+    elsewhere), instead of from M_e alone. With ``config.theta_image`` > 0, ``image_views``
+    close-ups of ``image_size`` pixels around the seam give the image-space targets
+    (:mod:`cm_mitsuba.texture_targets`). Returns the GLB's parts read back (for
     rendering) and the texture metrics before and after harmonisation.
     """
     out = Path(out)
@@ -80,28 +85,49 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
         _, _, d2 = closest_surface_points(points, original.vertices, original.faces)
         return np.clip((np.sqrt(d2) - on_original * diag) / (blend * diag), 0.0, 1.0)
 
-    def initial(points: np.ndarray, off: np.ndarray) -> np.ndarray:
-        # New surface that still lies on M_o (the re-made band away from the fillet) keeps M_o's
-        # texture; it fades into M_e's colours over `blend` of distance from M_o's surface
-        # (``off`` = off_original(points)).
-        w = off[:, None]
-        generated = transfer_colors(points, reference, pbr=True)
+    def generated(points: np.ndarray) -> np.ndarray:
+        """The new colours at ``points``: M_e's (or the edited image's where its camera sees them)."""
+        colors = transfer_colors(points, reference, pbr=True)
         if image_projection is not None:
             image, view = image_projection
             face, _, _ = closest_surface_points(points, fused_vertices, fused_faces)
             normals = face_normals[face]
             rgb, seen = project_reference_image(points, normals, image, view,
                                                 occluder=(fused_vertices, fused_faces))
-            generated[seen, :3] = rgb[seen, :3]
-        return ((1 - w) * transfer_colors(points, original, pbr=True) + w * generated).astype(np.float32)
+            colors[seen, :3] = rgb[seen, :3]
+        return colors
+
+    def kept(points: np.ndarray) -> np.ndarray:
+        return transfer_colors(points, original, pbr=True)
+
+    def initial(points: np.ndarray, off: np.ndarray) -> np.ndarray:
+        # New surface that still lies on M_o (the re-made band away from the fillet) keeps M_o's
+        # texture; it fades into M_e's colours over `blend` of distance from M_o's surface
+        # (``off`` = off_original(points)).
+        w = off[:, None]
+        return ((1 - w) * kept(points) + w * generated(points)).astype(np.float32)
 
     freedom = off_original(new_points)
     new_colors = initial(new_points, freedom)
     pr_colors = transfer_colors(pr_points, original, pbr=True)
     seconds = {"transfer": lap()}
+    cfg = config or HarmonizationConfig()
+    image = None
+    if cfg.theta_image > 0:
+        # the rendered passes around the seam, Γ-blended (texture_targets); views other than the
+        # close-ups the seam figures are measured from
+        is_new = np.zeros(len(fused_faces), bool)
+        is_new[regions.new_faces] = True
+        seam = fused_vertices[np.intersect1d(new_f.ravel(), pr_f.ravel())]
+        views = closeup_views(seam if len(seam) else new_points, fused_vertices, fused_faces, views=image_views,
+                              size=image_size, elevations=(35.0, 70.0), azimuth_offset=30.0)
+        targets = albedo_targets(fused_vertices, fused_faces, is_new, views, off_original, kept, generated)
+        off = off_original(targets.points)
+        image = (targets.points, initial(targets.points, off), off, targets.colors)
+        seconds["image_targets"] = lap()
     # Harmonisation acts where the surface is new; on M_o's surface it keeps M_o's texture.
-    result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, config,
-                               freedom=freedom)
+    result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, cfg,
+                               freedom=freedom, image=image)
     seconds["harmonise"] = lap()
     # Baked per texel from the full-detail initial colours plus the harmonising residual field
     # (the samples alone would blur texture detail finer than their spacing), gated the same way.

@@ -29,16 +29,18 @@ from .mesh import vertex_normals, within
 from .objects import TexturedMesh
 
 
-def closeup_views(seam: np.ndarray, vertices: np.ndarray, faces: np.ndarray, views: int = 3, size: int = 256):
-    """Cameras around the seam, looking at it from outside along its mean normal."""
+def closeup_views(seam: np.ndarray, vertices: np.ndarray, faces: np.ndarray, views: int = 3, size: int = 256,
+                  elevations: tuple[float, ...] = (55.0,), azimuth_offset: float = 0.0):
+    """Cameras around the seam, looking at it from outside along its mean normal
+    (``elevations`` above the seam's tangent plane, as :func:`cameras.rig`)."""
     from .cameras import rig
 
     normal = vertex_normals(vertices, faces)[cKDTree(vertices).query(seam)[1]].sum(axis=0)
     normal = normal / max(np.linalg.norm(normal), 1e-12)
     diag = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     around = vertices[within(vertices, seam, 0.12 * diag)]
-    return rig(around if len(around) else seam, n_views=views, elevations=(55.0,), axis=tuple(normal),
-               resolution=size, fill=0.8)
+    return rig(around if len(around) else seam, n_views=views, elevations=elevations, axis=tuple(normal),
+               resolution=size, fill=0.8, azimuth_offset=azimuth_offset)
 
 
 def render_closeups(parts: dict[str, TexturedMesh], original: TexturedMesh, views, spp: int = 32) -> list[dict]:

@@ -24,6 +24,7 @@ from cm_mitsuba import procedural as P
 from cm_mitsuba.backends import (BackendError, CommandEditor, CommandLifter, FileEditor, FileLifter, MeshyLifter,
                                  ProceduralBackend, make_editor, make_lifter, reference_view)
 from cm_mitsuba.backends import procedural as BP
+from cm_mitsuba.cameras import camera_rays
 from cm_mitsuba.io import InputError, write_image
 from cm_mitsuba.spec import Arrow, Backend, Camera, EditSpec, SpecError
 
@@ -256,7 +257,7 @@ def test_reference_view_matches_the_camera():
     assert (view.origin, view.fov, view.width, view.height) == ((1.0, 2.0, 3.0), 30.0, 20, 10)
     # The projection written out above and the backend's Mitsuba rays agree.
     point = np.array([0.3, -0.2, 0.1])
-    o, d = BP.camera_rays(reference_view(CAMERA), project(point, CAMERA)[None])
+    o, d = camera_rays(reference_view(CAMERA), project(point, CAMERA)[None])
     q = point - o[0]
     assert np.linalg.norm(q - (q @ d[0]) * d[0]) < 1e-4
 

@@ -20,8 +20,9 @@ def disk(h, w, cy, cx, r):
     return (yy - cy) ** 2 + (xx - cx) ** 2 <= r * r
 
 
-def reference_blend(t, s, m, mixed=False):
-    """Independent pixel-by-pixel assembly of Pérez's equations, solved directly."""
+def reference_blend(t, s, m, mixed=False, links=None):
+    """Independent pixel-by-pixel assembly of Pérez's equations, solved directly (``links``:
+    unlinked neighbours are dropped, like those outside the image)."""
     h, w = m.shape
     index = -np.ones((h, w), int)
     index[m] = np.arange(m.sum())
@@ -33,6 +34,11 @@ def reference_blend(t, s, m, mixed=False):
             qy, qx = y + dy, x + dx
             if not (0 <= qy < h and 0 <= qx < w):
                 continue                      # Neumann: the missing neighbour is dropped
+            if links is not None:
+                right, down = links
+                linked = right[y, min(x, qx)] if dy == 0 else down[min(y, qy), x]
+                if not linked:
+                    continue
             rows.append(i), cols.append(i), vals.append(1.0)
             g = s[y, x] - s[qy, qx]
             if mixed:
@@ -332,3 +338,47 @@ def test_agrees_with_opencv_seamless_clone():
     box[ys.min():ys.max() + 1, xs.min():xs.max() + 1] = True
     assert np.array_equal(theirs[~box], t[~box])
     assert np.array_equal(ours[~eroded], t[~eroded])
+
+
+@pytest.mark.parametrize("mixed", [False, True])
+def test_links_cut_neighbours_like_the_image_border(mixed):
+    rng = np.random.default_rng(3)
+    h, w = 30, 34
+    t, s = rng.random((h, w, 2)), rng.random((h, w, 2))
+    m = disk(h, w, 15, 17, 11)
+    links = (rng.random((h, w - 1)) > 0.2, rng.random((h - 1, w)) > 0.2)
+    # every cut anchored somewhere: the reference assembly has no pinning of free parts
+    links[0][15] = True
+    got = poisson_blend(t, s, m, mixed=mixed, links=links)
+    want = reference_blend(t, s, m, mixed=mixed, links=links)
+    assert np.abs(got - want).max() < 1e-9
+    assert np.array_equal(got[~m], t[~m])
+    # all links: the same problem as without them (the multigrid path on a larger mask)
+    big = disk(120, 130, 60, 65, 55)
+    tb, sb = rng.random((120, 130, 3)), rng.random((120, 130, 3))
+    full = (np.ones((120, 129), bool), np.ones((119, 130), bool))
+    assert np.abs(poisson_blend(tb, sb, big, links=full) - poisson_blend(tb, sb, big, rtol=1e-9)).max() < 1e-7
+
+
+def test_a_cut_off_part_keeps_the_source_and_a_one_sided_boundary_shifts_it():
+    rng = np.random.default_rng(4)
+    t, s = rng.random((3, 30)), rng.random((3, 30))
+    m = np.zeros((3, 30), bool)
+    m[1, 10:20] = True
+    right, down = np.ones((3, 29), bool), np.zeros((2, 30), bool)
+    right[1, 19] = False                           # cut on the right: Neumann there
+    f = poisson_blend(t, s, m, links=(right, down))
+    assert np.allclose(f[1, 10:20], s[1, 10:20] + t[1, 9] - s[1, 9], atol=1e-12)
+    right[1, 9] = False                            # no boundary left: the source itself
+    f = poisson_blend(t, s, m, links=(right, down))
+    assert np.array_equal(f[1, 10:20], s[1, 10:20])
+
+
+def test_bad_links_are_rejected():
+    t = np.zeros((8, 9))
+    m = np.zeros((8, 9), bool)
+    m[3:5, 3:5] = True
+    with pytest.raises(PoissonError, match="links must be boolean arrays of shape"):
+        poisson_blend(t, t, m, links=(np.ones((8, 9), bool), np.ones((7, 9), bool)))
+    with pytest.raises(PoissonError, match="pair"):
+        poisson_blend(t, t, m, links=5)

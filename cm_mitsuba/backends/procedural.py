@@ -56,6 +56,7 @@ from .. import procedural as P
 from ..mesh import unique_rows
 from ..objects import TexturedMesh
 from ..spec import EditSpec, SpecError
+from ..cameras import camera_rays
 from ..render import ray_cast
 from .base import check_options, check_reference_image, reference_view
 
@@ -229,18 +230,6 @@ def shifted_colors(colors: np.ndarray, distance: np.ndarray, period: float) -> n
     hue = np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
     stripe = (np.floor(distance / period) % 2)[:, None]
     return np.clip(colors @ hue.T * BRIGHTNESS * (1.0 - 0.25 * stripe), 0, 1).astype(np.float32)
-
-
-def camera_rays(view, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World ray origins and unit directions (N,3) through pixel positions (x right, y down;
-    pixel (i, j) is centred at (i + 0.5, j + 0.5))."""
-    import mitsuba as mi
-
-    px = np.asarray(pixels, np.float64).reshape(-1, 2)
-    film = mi.Point2f(((px[:, 0] + 0.5) / view.width).astype(np.float32),
-                      ((px[:, 1] + 0.5) / view.height).astype(np.float32))
-    ray, _ = view.sensor().sample_ray(0.0, 0.5, film, mi.Point2f(0.5, 0.5))
-    return np.array(ray.o, np.float64).reshape(3, -1).T, np.array(ray.d, np.float64).reshape(3, -1).T
 
 
 # ----------------------------------------------------------------------------------------
