@@ -82,19 +82,23 @@ def _xatlas_charts(v: np.ndarray, f: np.ndarray, size: int, padding: int) -> tup
     """Per-corner texel coordinates (F,3,2) (x right, y = image row) of an xatlas atlas within size²."""
     import xatlas
 
+    # xatlas treats the resolution as a target and overshoots it (by 30-40% on the suite's parts,
+    # measured), and each try repeats the chart computation (~2 s for 13k faces). So the charts
+    # are packed with 1.5x the gutter and the atlas is scaled down to fit when it overshoots by
+    # at most that much: the gutters stay at least ``padding`` texels wide.
+    wide = int(np.ceil(1.5 * padding))
     request = int(size)
     for _ in range(4):
         atlas = xatlas.Atlas()
         atlas.add_mesh(np.ascontiguousarray(v, np.float32), np.ascontiguousarray(f, np.uint32))
         pack = xatlas.PackOptions()
-        pack.resolution, pack.padding, pack.bilinear = request, int(padding), True
+        pack.resolution, pack.padding, pack.bilinear = request, wide, True
         atlas.generate(pack_options=pack)
         extent = max(atlas.width, atlas.height)
         if extent == 0:
             raise TextureDataError("xatlas made no charts: every face to bake has zero area")
-        if atlas.atlas_count == 1 and extent <= size:
+        if atlas.atlas_count == 1 and extent * padding <= size * wide:
             break
-        # xatlas treats the resolution as a target and may overshoot it: ask for less.
         request = max(8, int(request * size / extent) - 1)
     else:
         raise AtlasTooSmallError(f"xatlas could not fit the charts into {size}² texels with padding {padding}; "
@@ -103,8 +107,10 @@ def _xatlas_charts(v: np.ndarray, f: np.ndarray, size: int, padding: int) -> tup
     indices = np.asarray(indices, np.int64).reshape(-1, 3)
     if not np.array_equal(np.asarray(vmapping, np.int64)[indices], f):
         raise TextureDataError("xatlas reordered or dropped faces; remove degenerate faces first")
-    # The binding normalises by the atlas' own size, which may be smaller than requested.
+    # The binding normalises by the atlas' own size, which may differ from the one requested.
     texel = np.asarray(uvs, np.float64) * np.array([atlas.width, atlas.height], np.float64)
+    if extent > size:   # scaled about the texel centres: the half-texel margin at the border stays
+        texel = 0.5 + (texel - 0.5) * ((size - 1) / (extent - 1))
     return texel[indices], atlas.chart_count
 
 

@@ -285,7 +285,8 @@ def _run(spec: EditSpec, plan: Plan, out: Path, fast: bool, result: EditResult, 
     # fusion.colors = "image": the new region's colours from the edited image, projected through the camera
     projection = (edited, view) if spec.fusion.get("colors", "generated") == "image" else None
     fused, texture_report = fuse_texture(blend.vertices, blend.faces, original, colors, out, tex_cfg,
-                                         texture_size=1024, seed=spec.seed, image_projection=projection)
+                                         texture_size=512 if fast else 1024, seed=spec.seed,
+                                         image_projection=projection)
     result.fused = fused
     texture_report.update(rendered_seam(out / "fused.glb", original, boolean.seam_points, blend, fast))
     if spec.object:

@@ -387,6 +387,7 @@ def place_primitive(kind: str, vertices: np.ndarray, faces: np.ndarray, at: Surf
              "handle": (0.15, 0.0)}
     radius_frac, sink_frac = shape[kind]
     radius, sink = radius_frac * height, sink_frac * height
+    candidates = []                     # deeper and deeper: the first whose anchors are all inside
     for step in range(10):
         if kind == "sphere":
             prim = Primitive(kind, at.point, rot, height, (height + sink) / 2, sink)
@@ -398,9 +399,15 @@ def place_primitive(kind: str, vertices: np.ndarray, faces: np.ndarray, at: Surf
         else:
             prim = Primitive(kind, at.point, rot, height, radius, sink)
             need = 0.25 * radius
-        if (mesh_signed_distance(vertices, faces, prim.anchor_points()) < -need).all():
-            break
+        candidates.append((prim, need, prim.anchor_points()))
         sink *= 1.4
+    # one signed-distance query for all of them: each query builds libigl's tree of the body
+    # (20 ms on the suite's meshes, most of the suite's case set-up when asked per step)
+    distances = np.split(mesh_signed_distance(vertices, faces, np.vstack([c[2] for c in candidates])),
+                         np.cumsum([len(c[2]) for c in candidates])[:-1])
+    for (prim, need, _), d in zip(candidates, distances):
+        if (d < -need).all():
+            break
     else:
         raise ProceduralError(f"could not sink a {kind} of height {height:.4g} into the body at {at}; "
                               "use a smaller size or another point")

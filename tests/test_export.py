@@ -76,6 +76,8 @@ def test_bake_fills_charts_and_samples_the_field(cube_union):
     assert np.array_equal(faces, before)
     assert baked.uv.shape == (len(faces), 3, 2) and baked.image.shape == (128, 128, 3)
     assert baked.uv.min() >= 0 and baked.uv.max() <= 1 and baked.charts >= 1 and "charts=" in repr(baked)
+    # xatlas overshoots its target size and the atlas is scaled to fit: half a texel stays at the border
+    assert (baked.uv * 128).min() >= 0.5 - 1e-4 and (baked.uv * 128).max() <= 127.5 + 1e-4
     # Every chart texel is filled; the gutter is filled beyond the charts; the rest is background.
     assert baked.chart_mask.sum() > 2000 and not (baked.chart_mask & ~baked.filled).any()
     assert baked.filled.sum() > 1.1 * baked.chart_mask.sum()
