@@ -9,7 +9,9 @@ a label pass says which pixels show the new material. From these:
   render, and the L* gap between rings just inside and just outside the new region along
   that boundary (:func:`seam_rings`), in the result's render and in the original's: on a
   patterned texture the rings differ by several L* with no edit at all (spot's patches: -9.9),
-  so ``ring_gap_added``, their difference, is what the edit changed; and the same figures
+  so ``ring_gap_added``, their difference, is what the edit changed; the same across the
+  material boundary in albedo (``seam_albedo_*``: the texture alone; shaded, the seam also
+  shows the new shape's shading and shadow, which no texture should undo); and the same figures
   across the part's foot, where the result's surface leaves M_o (:func:`departed`: where the
   new colours take over from M_o's texture), shaded and as albedo (``foot_albedo_*``, the
   material alone: the part's shadow and shading left out). ``docs/texture_seam.md`` says why;
@@ -168,11 +170,13 @@ def seam_figures(renders: list[dict]) -> dict:
     preserved/new material boundary (``seam_*``, ``ring_gap*``), and across the foot where the
     surface leaves M_o (``foot_*``), shaded and, for the foot, as albedo (the material alone)."""
     seam = _boundary_figures(renders, lambda r: r["new"], "after")
+    seam_albedo = _boundary_figures(renders, lambda r: r["new"], "after_albedo")
     foot = _boundary_figures(renders, departed, "after")
     albedo = _boundary_figures(renders, departed, "after_albedo")
     out = {"seam_pixel_pairs": seam["pixel_pairs"]}
     out.update({f"seam_{k}": seam[k] for k in ("de_median", "de_p95", "de_original_median", "de_original_p95")})
     out.update({k: seam[k] for k in ("ring_gap", "ring_gap_original", "ring_gap_added")})
+    out.update({f"seam_albedo_{k}": seam_albedo[k] for k in ("de_median", "de_p95", "ring_gap_added")})
     out.update({f"foot_{k}": foot[k] for k in ("pixel_pairs", "de_median", "de_p95", "ring_gap_added")})
     out.update({f"foot_albedo_{k}": albedo[k] for k in ("de_median", "de_p95", "ring_gap", "ring_gap_added")})
     return out

@@ -261,6 +261,7 @@ def test_ring_gap_reads_the_seam_not_the_silhouette_or_the_texture():
     fig = seam_figures([{"after": after, "before": grey(0.5), "new": new, "covered": covered, "depth": depth,
                          "covered_before": covered, **flat}])
     assert abs(fig["ring_gap"]) < 1e-6 and abs(fig["ring_gap_added"]) < 1e-6
+    assert fig["seam_albedo_de_p95"] < 1e-6 and abs(fig["seam_albedo_ring_gap_added"]) < 1e-6
     # a texture whose two sides already differed: the gap is there before and after, nothing added
     patterned = np.where(new[..., None], grey(0.3), grey(0.6))
     fig = seam_figures([{"after": patterned, "before": patterned, "new": new, "covered": covered, "depth": depth,
@@ -272,6 +273,10 @@ def test_ring_gap_reads_the_seam_not_the_silhouette_or_the_texture():
     fig = seam_figures([{"after": halo, "before": grey(0.6), "new": new, "covered": covered, "depth": depth,
                          "covered_before": covered, **flat}])
     assert fig["ring_gap_added"] < -10
+    assert abs(fig["seam_albedo_ring_gap_added"]) < 1e-6        # shading alone: the material is continuous
+    fig = seam_figures([{"after": halo, "before": grey(0.6), "new": new, "covered": covered, "depth": depth,
+                         "covered_before": covered, **dict(flat, after_albedo=halo, before_albedo=grey(0.6))}])
+    assert fig["seam_albedo_ring_gap_added"] < -10 and fig["seam_albedo_de_p95"] > 10
 
 
 def test_foot_figures_read_where_the_surface_leaves_the_original():

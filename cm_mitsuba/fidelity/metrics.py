@@ -43,6 +43,8 @@ around the seam, and texture look-ups):
   part's silhouette over what lies behind it), the largest magnitude over the views;
   ``ring_gap_original``: the same rings in the original's render (the texture's own
   difference there); ``ring_gap_added``: their difference, the largest over the views.
+* ``seam_albedo_*``: the same across the material boundary in the albedo pass (the texture
+  alone: shaded, the seam also shows the new shape's own shading and shadow).
 * ``foot_*``: the same figures across the line where the result's surface leaves M_o's
   (:func:`~cm_mitsuba.texture_seam.departed`: the foot of an inserted part, where the new
   colours take over from M_o's texture; the material boundary above lies on M_o, where the
