@@ -4,9 +4,11 @@ The new region M_t^new is given as points with initial colours (e.g. from a
 texture generator), the preserved region M_t^pr as points with fixed colours.
 :func:`harmonize_texture` optimises a colour field of the new region with
 
-    L_tex = w_d L_distribution + theta_1 L_grad + theta_2 L_boundary
+    L_tex = w_d L_distribution + theta_1 L_grad + theta_2 L_boundary + theta_i L_image
 
-and returns the harmonised colours of the new samples; the preserved colours
+(``L_image``, optional: the field's rendered passes at pixels around the seam against
+their Γ-blended targets, :mod:`cm_mitsuba.texture_targets`; the design card's image-space
+supervision, as the geometry stage's normals) and returns the harmonised colours of the new samples; the preserved colours
 are never touched. Channels: 3 (sRGB base colour) or more (e.g. 5 = sRGB +
 roughness + metallic, the PBR case); all channels live in [0, 1].
 
@@ -33,6 +35,10 @@ Design choices (the paper leaves them open):
   The paper prints ``(1 - delta/d)^2``, which is undefined at the seam and
   grows with distance. The sum is divided by the number of band samples, so
   ``theta_2`` does not depend on the sampling density.
+- **Image term.** ``mean_j |C_init(x_j) + freedom_j R(x_j) - T_j|^2`` over a batch of
+  target pixels (first hits ``x_j``, Γ-blended passes ``T_j``): the albedo pass of a mesh
+  at a pixel is the colour at its first hit, so this is the render's loss, differentiated
+  exactly, without a visibility term (the geometry is fixed here).
 
 Defaults (:class:`HarmonizationConfig`), tuned on the built-in striped case
 (:func:`cm_mitsuba.texture_metrics.striped_fusion_case`): sigma = 0.1 in
@@ -197,7 +203,8 @@ class HarmonizationConfig:
     theta_grad       theta_1, weight of L_grad (0 disables).
     theta_boundary   theta_2, weight of L_boundary (0 disables).
     theta_image      Weight of L_image, the rendered passes against their Γ-blended
-                     targets (:mod:`cm_mitsuba.texture_targets`; 0 or no targets disables).
+                     targets (:mod:`cm_mitsuba.texture_targets`; 0 or no targets disables;
+                     20 measured best of 0, 20 and 100, ``docs/texture_seam.md``).
     image_batch      Target pixels per step for L_image (1024).
     sigma            KDE bandwidth in loss-space units (Lab/100 or RGB).
     space            ``"lab"`` (CIELAB / 100) or ``"rgb"`` for L_distribution.
@@ -221,7 +228,7 @@ class HarmonizationConfig:
     w_distribution: float = 1.0
     theta_grad: float = 80.0
     theta_boundary: float = 100.0
-    theta_image: float = 0.0
+    theta_image: float = 20.0
     image_batch: int = 1024
     sigma: float = 0.1
     space: str = "lab"
