@@ -372,6 +372,9 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
         if len(normals) != len(p_new) or np.any(np.linalg.norm(normals, axis=1) < 1e-12):
             raise TextureInputError("new_normals must be (N, 3) with one non-zero normal per new sample")
     image_arrays = _check_image_targets(image, c_new.shape[1])
+    if cfg.w_distribution == cfg.theta_grad == cfg.theta_boundary == 0 and image_arrays is None:
+        raise TextureInputError("the only loss term enabled is L_image and no image targets were given; "
+                                "pass image=... or enable another term")
     start = time.perf_counter()
     n, channels = c_new.shape
 

@@ -159,7 +159,8 @@ def test_bad_input_is_rejected(bad, match):
 
 
 @pytest.mark.parametrize("setting, match", [
-    (dict(w_distribution=0, theta_grad=0, theta_boundary=0), "all loss weights"),
+    (dict(w_distribution=0, theta_grad=0, theta_boundary=0, theta_image=0), "all loss weights"),
+    (dict(image_batch=0), "image_batch"),
     (dict(theta_grad=-1.0), "theta_grad"),
     (dict(space="hsv"), "space"),
     (dict(field="mlp"), "field"),

@@ -92,6 +92,8 @@ def test_harmonisation_fits_the_rendered_targets():
     assert abs(np.median(fitted.colors[:, 0]) - 0.55) < 0.03
     assert fitted.history["image"][-1] < 0.1 * fitted.history["image"][0]
     assert np.abs(fitted.colors[:, 1:] - c_new[:, 1:]).max() < 0.03
+    with pytest.raises(Exception, match="only loss term enabled is L_image"):
+        harmonize_texture(p_new, c_new, p_pr, c_pr, theta_image=1.0, **common)
     with pytest.raises(Exception, match="image arrays differ in length"):
         harmonize_texture(p_new, c_new, p_pr, c_pr, image=(pix, init[:5], np.ones(2000), target), theta_image=1.0,
                           **common)
