@@ -37,6 +37,14 @@ def sample_faces(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int)
     return points, cross[face] / np.maximum(area[face, None], 1e-30)
 
 
+def _faded(kept: np.ndarray, generated: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """The initial colours: new surface that still lies on M_o (the re-made band away from the
+    fillet) keeps M_o's texture ``kept``; it fades into the ``generated`` colours over ``blend``
+    of distance from M_o's surface (``off`` = ``off_original(points)``, 0 to 1)."""
+    w = np.asarray(off, np.float64)[:, None]
+    return ((1 - w) * kept + w * generated).astype(np.float32)
+
+
 def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
                  reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
                  texture_size: int = 1024, samples: int = 4000, seed: int = 0,
@@ -101,11 +109,7 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
         return transfer_colors(points, original, pbr=True)
 
     def initial(points: np.ndarray, off: np.ndarray) -> np.ndarray:
-        # New surface that still lies on M_o (the re-made band away from the fillet) keeps M_o's
-        # texture; it fades into M_e's colours over `blend` of distance from M_o's surface
-        # (``off`` = off_original(points)).
-        w = off[:, None]
-        return ((1 - w) * kept(points) + w * generated(points)).astype(np.float32)
+        return _faded(kept(points), generated(points), off)
 
     freedom = off_original(new_points)
     new_colors = initial(new_points, freedom)
@@ -121,9 +125,8 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
         seam = fused_vertices[np.intersect1d(new_f.ravel(), pr_f.ravel())]
         views = closeup_views(seam if len(seam) else new_points, fused_vertices, fused_faces, views=image_views,
                               size=image_size, elevations=(35.0, 70.0), azimuth_offset=30.0)
-        targets = albedo_targets(fused_vertices, fused_faces, is_new, views, off_original, kept, generated)
-        off = off_original(targets.points)
-        image = (targets.points, initial(targets.points, off), off, targets.colors)
+        t = albedo_targets(fused_vertices, fused_faces, is_new, views, off_original, kept, generated)
+        image = (t.points, _faded(t.kept, t.generated, t.freedom), t.freedom, t.colors)
         seconds["image_targets"] = lap()
     # Harmonisation acts where the surface is new; on M_o's surface it keeps M_o's texture.
     result = harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals, cfg,

@@ -40,6 +40,9 @@ class ImageTargets:
     colors: np.ndarray      # (P, C) the target passes there (sRGB base colour first, then PBR channels)
     views: tuple            # the views they were rendered from
     pixels: tuple           # per view, how many of the P pixels it gave
+    freedom: np.ndarray     # (P,) ``freedom`` at the hits, and the colours that were looked up
+    kept: np.ndarray        # (P, C) there for the blend (so the caller need not look them up again)
+    generated: np.ndarray   # (P, C)
 
     def __repr__(self) -> str:
         return f"ImageTargets(pixels={len(self.points)}, channels={self.colors.shape[1]}, views={len(self.views)})"
@@ -69,7 +72,8 @@ def albedo_targets(vertices: np.ndarray, faces: np.ndarray, new_faces: np.ndarra
     origins, directions = (np.vstack([r[k] for r in rays]) for k in (0, 1))
     points, hit, face = ray_cast(vertices, faces, origins, directions, return_faces=True)
     depth = np.linalg.norm(points - origins, axis=1)
-    out_points, out_colors, counts = [], [], []
+    out: dict[str, list] = {"points": [], "colors": [], "freedom": [], "kept": [], "generated": []}
+    counts = []
     start = 0
     for view in views:
         shape = (view.height, view.width)
@@ -92,9 +96,12 @@ def albedo_targets(vertices: np.ndarray, faces: np.ndarray, new_faces: np.ndarra
         links = surface_links(p.reshape(*shape, 3), d.reshape(shape), h.reshape(shape), pixel)
         blended = poisson_blend(target.reshape(*shape, channels), source.reshape(*shape, channels),
                                 omega.reshape(shape), links=links)
-        out_points.append(p[omega])
-        out_colors.append(np.clip(blended.reshape(-1, channels)[omega], 0.0, 1.0))
+        for key, value in (("points", p), ("colors", np.clip(blended.reshape(-1, channels), 0.0, 1.0)),
+                           ("freedom", free), ("kept", target), ("generated", source)):
+            out[key].append(value[omega])
         counts.append(int(omega.sum()))
-    if not out_points:
-        return ImageTargets(np.zeros((0, 3)), np.zeros((0, 0)), tuple(views), tuple(counts))
-    return ImageTargets(np.vstack(out_points), np.vstack(out_colors), tuple(views), tuple(counts))
+    if not counts or not sum(counts):
+        empty = np.zeros((0, 0))
+        return ImageTargets(np.zeros((0, 3)), empty, tuple(views), tuple(counts), np.zeros(0), empty, empty)
+    joined = {k: np.concatenate(v) for k, v in out.items()}
+    return ImageTargets(views=tuple(views), pixels=tuple(counts), **joined)
