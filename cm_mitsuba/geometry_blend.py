@@ -54,6 +54,7 @@ class BlendConfig:
     target_edge: float | None = None  # band edge length; default: band_edge_length()
     falloff: float = 0.4              # fraction of eps1 over which the SDF's freedom fades to 0
     warm_start: bool = True           # initialise the band's SDF as a blend of M_t's and M_e's
+    exact_rebind: bool = True         # a warm start whose band broke is bound to the exact blend too (MeshBlendField)
     remesh_iterations: int = 4
     bind_every: int = 250             # keep the grid of the lowest recent loss, checked every so many steps
     settle: bool = True               # put the band back on M_t where M_e keeps its shape (see settle)
@@ -104,6 +105,7 @@ class BlendResult:
     validated: bool = False                              # fuse_geometry checked the output (new_defects)
     attempts: list[dict] = field(default_factory=list)  # each try of fuse_geometry: settings changed, defects
     warm: "BlendResult | None" = None                    # the warm start bound without optimising, a candidate
+    bound_to: str = "grid"                               # the field the band was bound to: "grid" or "mesh"
 
     def __repr__(self) -> str:
         return (f"BlendResult(vertices={len(self.vertices)}, faces={len(self.faces)}, "
@@ -178,6 +180,90 @@ def numpy_field(grid: SDFGrid):
             return np.array(grid.gradient(as_points(p)), np.float64).T
 
     return sdf, grad
+
+
+class MeshBlendField:
+    """The warm start's field without a grid: ``f = (1 - w) d_t + w d_e``, with the exact signed
+    distances to the Boolean (``d_t``) and to the reference (``d_e``) and the freedom ``w`` of
+    :func:`freedom` evaluated at each query point, not interpolated between nodes.
+
+    A trilinear grid rounds off what is thinner than a few voxels (a fin, an ear, the rim of a
+    thin wall); the meshes' own distances keep such parts exactly. Bound to this field, the band
+    keeps sharper seams than on the grid and is not more often valid, but some bands that broke
+    on the grid bind cleanly on it (finding 13 of ``docs/geometry_fidelity.md``): it is the
+    second try of a warm start whose band broke (``BlendConfig.exact_rebind``). Both
+    meshes are cut down to the faces within ``box`` first, so each query's AABB tree is small;
+    distances are signed by pseudonormals, which hold on a cut-down (open) mesh wherever the
+    closest point is not on the cut, i.e. for points well inside ``box``. ``sdf`` and ``grad``
+    take and return numpy arrays, as :func:`~cm_mitsuba.remesh.project_to_sdf` wants.
+    """
+
+    def __init__(self, boolean: tuple[np.ndarray, np.ndarray], reference: tuple[np.ndarray, np.ndarray],
+                 free: np.ndarray, ramp: float, box: tuple[np.ndarray, np.ndarray]):
+        lo, hi = box
+        pad = 0.5 * (hi - lo)
+        self._meshes = [_cropped(*mesh, lo - pad, hi + pad) for mesh in (boolean, reference)]
+        vt = boolean[0]
+        inside = np.all((vt > lo - pad) & (vt < hi + pad), axis=1)
+        frozen = vt[~free & inside] if (~free & inside).any() else np.full((1, 3), 1e30)
+        self._trees = (cKDTree(vt[free]), cKDTree(frozen))   # (free, frozen) vertices, for freedom()
+        self.ramp = float(ramp)
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __repr__(self) -> str:
+        return (f"MeshBlendField(faces={len(self._meshes[0][1])}+{len(self._meshes[1][1])}, "
+                f"ramp={self.ramp:.3g})")
+
+    def _evaluate(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # project_to_sdf asks for the value and then the gradient at the same points: one query for both
+        if self._last is not None and self._last[0].shape == p.shape and np.array_equal(self._last[0], p):
+            return self._last[1], self._last[2]
+        (d_t, g_t), (d_e, g_e) = (_signed_distance_gradient(*mesh, p) for mesh in self._meshes)
+        w = freedom(p, *self._trees, self.ramp)
+        value = (1.0 - w) * d_t + w * d_e
+        # Not the exact gradient: the fade's own, (d_e - d_t) grad w, is left out. It is constant over
+        # each free/frozen vertex pair's Voronoi cell and jumps between cells (|grad w| ~ 1 / ramp);
+        # projecting along it drifted vertices sideways and tangled the band (spot-0: 972 vertices
+        # given back to the Boolean with it, none without). The blend of the two unit normals still
+        # leads each Newton step to the zero set, whose value above is exact.
+        gradient = (1.0 - w)[:, None] * g_t + w[:, None] * g_e
+        self._last = (p.copy(), value, gradient)
+        return value, gradient
+
+    def sdf(self, p: np.ndarray) -> np.ndarray:
+        return self._evaluate(np.asarray(p, np.float64).reshape(-1, 3))[0]
+
+    def grad(self, p: np.ndarray) -> np.ndarray:
+        return self._evaluate(np.asarray(p, np.float64).reshape(-1, 3))[1]
+
+
+def _cropped(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, hi: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The faces with a corner inside the box [lo, hi] (all vertices kept: indices stay valid)."""
+    inside = np.all((vertices > lo) & (vertices < hi), axis=1)
+    f = np.asarray(faces, np.int64)
+    return np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(f[inside[f].any(axis=1)])
+
+
+def _signed_distance_gradient(vertices: np.ndarray, faces: np.ndarray, p: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) signed distance to the mesh (pseudonormal sign) and its (N,3) gradient: the unit
+    direction from the closest point, or the pseudonormal there for points on the surface."""
+    if len(p) == 0:
+        return np.zeros(0), np.zeros((0, 3))
+    s, _, c, n = igl.signed_distance(np.ascontiguousarray(p), vertices, faces,
+                                     sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    away = p - c
+    length = np.linalg.norm(away, axis=1)
+    on = length < 1e-12
+    g = np.where(on[:, None], n, np.sign(s)[:, None] * away / np.maximum(length, 1e-300)[:, None])
+    return s, g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+
+def freedom(points: np.ndarray, free: cKDTree, frozen: cKDTree, ramp: float) -> np.ndarray:
+    """(N,) freedom ``clip((d_frozen - d_free) / ramp, 0, 1)`` at the points, from the nearest
+    free and frozen vertices (KD-trees over them): what :func:`node_weights` gives the grid's nodes."""
+    return np.clip((frozen.query(points)[0] - free.query(points)[0]) / ramp, 0.0, 1.0)
 
 
 def laplacian_energy(values: mi.TensorXf, shape: tuple[int, int, int], weight: mi.Float) -> mi.Float:
@@ -292,13 +378,13 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
 # --------------------------------------------------------------- the binding
 
 
-def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, grid: SDFGrid,
+def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: SDFGrid | MeshBlendField,
               target_edge: float, iterations: int, reference: tuple | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Remesh the free band toward ``target_edge`` with its vertices projected onto the SDF's zero set;
-    with ``reference = (the Boolean's Surface, M_e's Surface, seam)``, then :func:`settle` it where the
-    reference keeps the Boolean's shape."""
-    sdf, grad = numpy_field(grid)
+    """Remesh the free band toward ``target_edge`` with its vertices projected onto the field's zero
+    set (a grid or a :class:`MeshBlendField`); with ``reference = (the Boolean's Surface, M_e's
+    Surface, seam)``, then :func:`settle` it where the reference keeps the Boolean's shape."""
+    sdf, grad = numpy_field(field) if isinstance(field, SDFGrid) else (field.sdf, field.grad)
     result = remesh_band(vertices, faces, free, target_edge, iterations=iterations,
                          project=lambda p: project_to_sdf(p, sdf, grad, steps=4))
     v = result.vertices
@@ -348,7 +434,7 @@ def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: S
     return v
 
 
-def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, grid: SDFGrid,
+def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: SDFGrid | MeshBlendField,
                     target_edge: float, iterations: int, rounds: int = 4,
                     reference: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """:func:`bind_band`, then where the bound band is still folded or crosses itself (a part
@@ -358,7 +444,7 @@ def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, g
     Returns ``(vertices, faces, free mask, vertices frozen here)``. Frozen surface is the
     Boolean's, which is valid, so the band gives up fidelity locally instead of validity.
     """
-    v, f, band = bind_band(vertices, faces, free, grid, target_edge, iterations, reference)
+    v, f, band = bind_band(vertices, faces, free, field, target_edge, iterations, reference)
     initial, free = free, free.copy()
     radius, frozen = 3.0 * target_edge, 0
     for _ in range(rounds):
@@ -376,7 +462,7 @@ def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, g
         frozen += len(idx)
         if not free.any():    # nothing could be re-made validly: the Boolean's mesh, its band as the band
             return vertices.copy(), faces.copy(), initial.copy(), frozen
-        v, f, band = bind_band(vertices, faces, free, grid, target_edge, iterations, reference)
+        v, f, band = bind_band(vertices, faces, free, field, target_edge, iterations, reference)
         radius *= 1.5
     else:
         if broken_faces(v, f, band).any():   # still broken after the last round: the Boolean's mesh
@@ -594,20 +680,39 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
 
     surfaces = (Surface(vt, ft), Surface(ve, fe), seam) if cfg.settle else None
 
-    def bound(values: np.ndarray, run: list[float], stopped: bool, spent: dict) -> BlendResult:
+    def bound(values: np.ndarray, run: list[float], stopped: bool, spent: dict,
+              exact: MeshBlendField | None = None, rounds: int = 4) -> BlendResult:
         field_ = SDFGrid(values, grid.bbox_min, grid.bbox_max)
         t0 = time.perf_counter()
-        v_out, f_out, band, frozen = bind_valid_band(vt, ft, free, field_, target_edge, cfg.remesh_iterations,
-                                                     reference=surfaces)
+        v_out, f_out, band, frozen = bind_valid_band(vt, ft, free, exact or field_, target_edge,
+                                                     cfg.remesh_iterations, rounds, reference=surfaces)
         result = BlendResult(v_out, f_out, band, regions, field_, targets, free, run, len(run),
                              time.perf_counter() - start, stopped, {**spent, "bind": time.perf_counter() - t0})
-        result.refrozen = frozen
+        result.refrozen, result.bound_to = frozen, "mesh" if exact else "grid"
         return result
 
+    def warm(run: list[float], stopped: bool, spent: dict) -> BlendResult:
+        # The warm start's field is known without its grid, from the two meshes' distances. Bound
+        # to that instead, the band keeps a sharper seam where the grid's band was clean, and
+        # where the grid's band broke it mostly breaks as well, but not always (finding 13 of
+        # docs/geometry_fidelity.md): so where the grid's band had to give vertices back, the
+        # exact field is tried as it is (no refreezing rounds: a band it breaks costs one bind)
+        # and a clean band it gives is the candidate.
+        values = np.array(initial.array, np.float32).reshape(grid.shape)
+        on_grid = bound(values, run, stopped, spent)
+        if not (cfg.exact_rebind and on_grid.refrozen):
+            return on_grid
+        exact = MeshBlendField((vt, ft), (ve, fe), free, cfg.falloff * regions.eps1, (lo, hi))
+        on_mesh = bound(values, run, stopped, spent, exact, rounds=0)
+        on_mesh.timings["bind"] += on_grid.timings["bind"]
+        return on_mesh if on_mesh.refrozen == 0 else replace(on_grid, timings=on_mesh.timings)
+
+    if cfg.iterations == 0:
+        return warm(losses, interrupted, timings) if cfg.warm_start else bound(best_values, losses, interrupted,
+                                                                                timings)
     result = bound(best_values, losses, interrupted, timings)
-    if cfg.warm_start and cfg.iterations > 0:
-        result.warm = bound(np.array(initial.array, np.float32).reshape(grid.shape), [], False,
-                            {"setup": timings["setup"], "loop": 0.0})
+    if cfg.warm_start:
+        result.warm = warm([], False, {"setup": timings["setup"], "loop": 0.0})
     return result
 
 
@@ -711,7 +816,11 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     spent: dict = {}            # time of all the attempts, not only the kept one's
     losses: list[float] = []    # the last optimisation's, shown even when its warm start is kept
     for changes in retry_settings(base, 1.0):
-        optimised = blend_geometry(unit_boolean, *unit_reference, replace(base, **changes))
+        # The exact field is the same for the finer grid of the second setting, and with the third's
+        # narrower band its bands broke as often as the grid's (finding 13): it is tried once.
+        first = not attempts
+        optimised = blend_geometry(unit_boolean, *unit_reference,
+                                   replace(base, **changes, exact_rebind=base.exact_rebind and first))
         # Of all valid candidates the best seam is kept, so the optimisation never ships a band
         # worse than the one it started from. A setting whose valid candidates all had to give
         # parts of the band back to the Boolean (refrozen) keeps the Boolean's crease there:
@@ -733,7 +842,8 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
                     valid.append((seam_score(figures, plain), len(attempts), blend))
             checks += time.perf_counter() - t0
             attempts.append({"settings": frame.settings_from_unit(settings), "defects": defects,
-                             "refrozen": int(blend.refrozen), "iterations": blend.iterations_run, "kept": False})
+                             "refrozen": int(blend.refrozen), "iterations": blend.iterations_run,
+                             "field": blend.bound_to, "kept": False})
             if not defects:
                 attempts[-1]["score"] = valid[-1][0]
                 clean |= blend.refrozen == 0

@@ -59,14 +59,21 @@ def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple
 
 
 def _kept_note(attempts: list[dict]) -> list[str]:
-    """Say so when the band written is a warm start that beat the optimised bands."""
+    """Say so when the band written is a warm start that beat the optimised bands, and when it was
+    bound to the meshes' exact distances instead of a grid."""
     kept = [a for a in attempts if a.get("kept")]
-    if not kept or kept[0]["settings"].get("iterations") != 0:
+    if not kept:
         return []
+    notes = []
+    if kept[0].get("field") == "mesh":
+        notes.append("the band was bound to the two meshes' exact distances, not to the warm start's grid "
+                     "(bound to the grid, it broke and had to give vertices back to the Boolean)")
+    if kept[0]["settings"].get("iterations") != 0:
+        return notes
     others = [a["score"] for a in attempts if "score" in a and not a["kept"] and a["settings"].get("iterations") != 0]
     beaten = f" (seam score {kept[0]['score']:.3g} against the optimised band's {min(others):.3g})" if others else ""
-    return ["the warm start (M_e's field faded into M_t's), bound without optimising, made the better seam"
-            f"{beaten} and was kept; loss_curve.png shows the optimisation it beat"]
+    return notes + ["the warm start (M_e's field faded into M_t's), bound without optimising, made the better seam"
+                    f"{beaten} and was kept; loss_curve.png shows the optimisation it beat"]
 
 
 def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendResult,

@@ -194,3 +194,100 @@ def test_open_photoscan_is_refused_clearly(shared_meshes):
     ball = procedural.objects.sphere(2, radius=0.05, center=mesh.vertices[0])
     with pytest.raises(MeshDefectError, match="open boundary"):
         fuse_geometry((mesh.vertices, mesh.faces), (ball.vertices, ball.faces), (ball.vertices, ball.faces), "union")
+
+
+def _slab(thickness: float, z: float = 0.0, subdivisions: int = 3):
+    import trimesh
+
+    mesh = trimesh.creation.box(extents=(0.6, 0.6, thickness))
+    for _ in range(subdivisions):
+        mesh = mesh.subdivide()
+    return mesh.vertices + [0.0, 0.0, z], np.asarray(mesh.faces, np.int64)
+
+
+def test_mesh_blend_field_keeps_parts_a_grid_rounds_off():
+    """The warm start's field evaluated from the meshes is exact where a grid is not: a slab a
+    voxel of a 64^3 grid holds two and a half of, its distance, gradient and projection to 1e-9."""
+    from cm_mitsuba.remesh import project_to_sdf
+    from cm_mitsuba.sdfgrid import SDFGrid
+
+    half = 0.0025
+    v, f = _slab(2 * half)
+    lo, hi = np.full(3, -0.4), np.full(3, 0.4)
+    field = geometry_blend.MeshBlendField((v, f), (v, f), np.ones(len(v), bool), 0.1, (lo, hi))
+    rng = np.random.default_rng(0)
+    p = np.c_[rng.uniform(-0.2, 0.2, (400, 2)), rng.uniform(-0.03, 0.03, 400)]
+    exact = np.abs(p[:, 2]) - half
+    assert np.abs(field.sdf(p) - exact).max() < 1e-9
+    assert np.allclose(field.grad(p), np.c_[np.zeros((400, 2)), np.sign(p[:, 2])], atol=1e-9)
+    on = project_to_sdf(p, field.sdf, field.grad, steps=2)
+    assert np.abs(np.abs(on[:, 2]) - half).max() < 1e-9
+    grid = SDFGrid.from_mesh(v, f, 64, bbox=(lo, hi))
+    assert float(grid.voxel_size.min()) > 2 * (2 * half)
+    grid_sdf, _ = geometry_blend.numpy_field(grid)
+    assert np.abs(grid_sdf(p) - exact).max() > 1e-3
+
+
+def test_mesh_blend_field_fades_from_the_boolean_to_the_reference():
+    """Near frozen vertices the field is the Boolean's distance, deep in the band the reference's,
+    in between their blend; projection along its gradient (the blend of the two normals) reaches
+    the zero set there too."""
+    from cm_mitsuba.remesh import project_to_sdf
+
+    v_t, f_t = _slab(0.05)
+    v_e, f_e = _slab(0.05, z=0.01)
+    free = v_t[:, 0] > 0.0
+    lo, hi = v_t.min(0) - 0.1, v_t.max(0) + 0.1
+    field = geometry_blend.MeshBlendField((v_t, f_t), (v_e, f_e), free, 0.1, (lo, hi))
+    frozen_side = np.array([[-0.2, 0.0, 0.03], [-0.25, 0.1, -0.04]])
+    free_side = np.array([[0.2, 0.0, 0.04], [0.25, -0.1, -0.02]])
+    assert np.allclose(field.sdf(frozen_side), np.abs(frozen_side[:, 2]) - 0.025, atol=1e-9)
+    assert np.allclose(field.sdf(free_side), np.abs(free_side[:, 2] - 0.01) - 0.025, atol=1e-9)
+    rng = np.random.default_rng(1)
+    p = np.c_[rng.uniform(0.02, 0.12, 300), rng.uniform(-0.2, 0.2, 300), rng.uniform(0.03, 0.06, 300)]
+    w = geometry_blend.freedom(p, *field._trees, field.ramp)
+    assert ((w > 0) & (w < 1)).mean() > 0.5              # the fade is where these points are
+    assert np.allclose(field.sdf(p), (1 - w) * (p[:, 2] - 0.025) + w * (p[:, 2] - 0.035), atol=1e-9)
+    assert np.allclose(field.grad(p), [0.0, 0.0, 1.0], atol=1e-9)
+    on = project_to_sdf(p, field.sdf, field.grad, steps=6)
+    assert np.abs(field.sdf(on)).max() < 1e-6
+    assert np.all((on[:, 2] > 0.025 - 1e-9) & (on[:, 2] < 0.035 + 1e-9))   # between the two surfaces
+
+
+def test_a_warm_start_whose_band_broke_is_bound_to_the_exact_field(monkeypatch):
+    """Where the grid's band had to be given back to the Boolean, the warm start is bound to the
+    meshes' exact distances too, once and as it is: a clean band from it is the candidate, a
+    broken one is not (the grid's band stays), and the later settings do not try it again."""
+    honest = geometry_blend.bind_valid_band
+    calls = []
+    breaks = {"SDFGrid": 50, "MeshBlendField": 0}
+
+    def breaking(vertices, faces, free, field, target_edge, iterations, rounds=4, reference=None):
+        calls.append((type(field).__name__, rounds))
+        v, f, band, frozen = honest(vertices, faces, free, field, target_edge, iterations, rounds, reference)
+        return v, f, band, frozen + breaks[type(field).__name__]
+
+    monkeypatch.setattr(geometry_blend, "bind_valid_band", breaking)
+    edit = procedural.builtin_case("sphere_cylinder_insert")
+
+    def fuse(**settings):
+        calls.clear()
+        return fuse_geometry(edit.original, edit.region, edit.reference, edit.operation,
+                             BlendConfig(iterations=0, progress=False, **settings))
+
+    boolean, blend = fuse()
+    assert calls == [("SDFGrid", 4), ("MeshBlendField", 0)]
+    kept = [a for a in blend.attempts if a["kept"]]
+    assert kept[0]["field"] == "mesh" and kept[0]["refrozen"] == 0 and not blend.rejected
+    assert len(blend.attempts) == 1                       # clean: no safer settings needed
+    notes = geometry_report(boolean, blend, edit.reference, edit.original)["notes"]
+    assert any("exact distances" in note for note in notes)
+
+    breaks["MeshBlendField"] = 50                         # the exact field's band breaks too
+    blend = fuse()[1]
+    assert calls.count(("MeshBlendField", 0)) == 1 and len(calls) == 4      # three settings, one exact try
+    assert [a["field"] for a in blend.attempts] == ["grid"] * 3
+    assert {a["refrozen"] for a in blend.attempts} == {50}
+
+    fuse(exact_rebind=False)
+    assert all(name == "SDFGrid" for name, _ in calls)
