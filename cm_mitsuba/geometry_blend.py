@@ -219,7 +219,8 @@ class MeshBlendField:
         if self._last is not None and self._last[0].shape == p.shape and np.array_equal(self._last[0], p):
             return self._last[1], self._last[2]
         (d_t, g_t), (d_e, g_e) = (_signed_distance_gradient(*mesh, p) for mesh in self._meshes)
-        w = freedom(p, *self._trees, self.ramp)
+        free, frozen = self._trees
+        w = freedom(free.query(p)[0], frozen.query(p)[0], self.ramp)
         value = (1.0 - w) * d_t + w * d_e
         # Not the exact gradient: the fade's own, (d_e - d_t) grad w, is left out. It is constant over
         # each free/frozen vertex pair's Voronoi cell and jumps between cells (|grad w| ~ 1 / ramp);
@@ -260,10 +261,11 @@ def _signed_distance_gradient(vertices: np.ndarray, faces: np.ndarray, p: np.nda
     return s, g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
 
 
-def freedom(points: np.ndarray, free: cKDTree, frozen: cKDTree, ramp: float) -> np.ndarray:
-    """(N,) freedom ``clip((d_frozen - d_free) / ramp, 0, 1)`` at the points, from the nearest
-    free and frozen vertices (KD-trees over them): what :func:`node_weights` gives the grid's nodes."""
-    return np.clip((frozen.query(points)[0] - free.query(points)[0]) / ramp, 0.0, 1.0)
+def freedom(d_free: np.ndarray, d_frozen: np.ndarray, ramp: float) -> np.ndarray:
+    """Freedom in [0, 1] from the distances to the nearest free and frozen vertices: 0 nearer the
+    frozen surface, rising to 1 over ``ramp`` into the band (the grid's nodes, :func:`node_weights`,
+    and :class:`MeshBlendField`'s query points)."""
+    return np.clip((d_frozen - d_free) / ramp, 0.0, 1.0)
 
 
 def laplacian_energy(values: mi.TensorXf, shape: tuple[int, int, int], weight: mi.Float) -> mi.Float:
@@ -371,7 +373,7 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
         d_frozen = cKDTree(frozen_points).query(nodes[near], distance_upper_bound=reach + ramp)[0]
     else:
         d_frozen = np.full(int(near.sum()), np.inf)
-    weight[near] = np.clip((d_frozen - d_free[near]) / ramp, 0.0, 1.0)
+    weight[near] = freedom(d_free[near], d_frozen, ramp)
     return weight
 
 

@@ -245,7 +245,7 @@ def test_mesh_blend_field_fades_from_the_boolean_to_the_reference():
     assert np.allclose(field.sdf(free_side), np.abs(free_side[:, 2] - 0.01) - 0.025, atol=1e-9)
     rng = np.random.default_rng(1)
     p = np.c_[rng.uniform(0.02, 0.12, 300), rng.uniform(-0.2, 0.2, 300), rng.uniform(0.03, 0.06, 300)]
-    w = geometry_blend.freedom(p, *field._trees, field.ramp)
+    w = geometry_blend.freedom(*(tree.query(p)[0] for tree in field._trees), field.ramp)
     assert ((w > 0) & (w < 1)).mean() > 0.5              # the fade is where these points are
     assert np.allclose(field.sdf(p), (1 - w) * (p[:, 2] - 0.025) + w * (p[:, 2] - 0.035), atol=1e-9)
     assert np.allclose(field.grad(p), [0.0, 0.0, 1.0], atol=1e-9)
