@@ -6,10 +6,12 @@ outward-oriented solid M_r that a Boolean with M_o turns into the edit:
 
 * ``'insert'`` (M_o ∪ M_r): M_r is what M_e adds.  The part of M_e lying more than ``tau``
   outside M_o, plus a *plug* under it: M_e restricted to a slab from ``sink`` below M_o's
-  surface to 2 ``tau`` above it, over the edit's footprint shrunk by ``tau / 2``.  The plug
-  overlaps M_o, so the union has a proper intersection curve where the plug's walls cross
-  M_o's surface; shrinking the footprint keeps M_e's own copy of the body surface (which
-  nearly coincides with M_o's) out of M_r.
+  surface to 2 ``tau`` above it, over the edit's footprint, where M_e stands at least
+  1.75 ``tau`` above M_o.  The plug overlaps M_o, so the union has a proper intersection curve
+  where the plug's walls cross M_o's surface; ending the footprint there keeps M_e's own copy
+  of the body surface (which nearly coincides with M_o's) out of M_r.  What the part has
+  beyond the footprint (the thin outer edge of a fillet, between ``tau`` and 1.75 ``tau`` above
+  M_o) is cut off: it would hover over M_o as a flap with a slot under it.
 * ``'delete'`` (M_o − M_r): M_r is what M_e removes.  The same construction with the roles
   swapped, applied to M_o inflated by ``sink`` along its normals, over the footprint grown
   by ``tau / 2`` (and by the connected fillet where M_o still stands ``tau / 2`` above M_e)
@@ -206,26 +208,37 @@ def _marching_solid(values: np.ndarray, origin: np.ndarray, h: float, what: str)
 # Extraction
 # ----------------------------------------------------------------------------------------
 
-def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, depth: float, margin: float,
-                    h: float, grow_into: tuple[np.ndarray, np.ndarray] | None = None) -> manifold3d.Manifold | None:
-    """The slab from ``depth`` under ``base``'s surface to 2 tau above it, over the edit's
-    footprint on that surface.
+def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, depth: float, lift: float,
+                    margin: float, h: float, grow_into: tuple[np.ndarray, np.ndarray] | None = None,
+                    with_lip: bool = False) -> tuple[manifold3d.Manifold | None, manifold3d.Manifold | None]:
+    """The slab from ``depth`` under ``base``'s surface to 2 tau (and half a node) above it, over
+    the edit's footprint on that surface, and (``with_lip``) the *lip*: the slab's part up to
+    2 tau outside the footprint (else None).
 
-    The footprint is where a surface point lifted 2 tau along its normal lands inside
+    The footprint is where a surface point lifted ``lift`` along its normal lands inside
     ``piece`` by more than ``margin`` (a negative margin: within -margin outside it).  With
     ``grow_into`` it also takes every connected stretch where the point lifted tau / 2 lies
     inside that mesh (v, f): the thin fillet of a deleted part, thinner than tau, goes too.
+    The lip reaches a quarter node into the footprint, so that what it cuts off a piece ends
+    inside the plug, never flush with the plug's wall.
     """
     pv, pf = _arrays(piece)
     # The grid reaches past the piece far enough for the slab and a deleted part's fillet.
     origin, hi = pv.min(0) - (depth + 6 * tau + 3 * h), pv.max(0) + (depth + 6 * tau + 3 * h)
     shape = _grid_shape(origin, hi, h)
-    phi, nearest = base.grid(origin, h, shape, max(depth, 2 * tau) + 2 * h)
+    phi, nearest = base.grid(origin, h, shape, max(depth, 2 * tau) + 3 * h)
     phi, nearest = phi.ravel(), nearest.ravel()
-    slab = (phi > -depth - 2 * h) & (phi < 2 * tau + 2 * h) & (nearest >= 0)
+    slab = (phi > -depth - 2 * h) & (phi < 2 * tau + 3 * h) & (nearest >= 0)
     c, n = base.points[nearest[slab]], base.normals[nearest[slab]]
     foot = np.full(phi.shape, h)
-    foot[slab] = _Distance(pv, pf, h / 2).signed(c + 2 * tau * n) + margin
+    foot[slab] = _Distance(pv, pf, h / 2).signed(c + lift * n) + margin
+    # Where M_e hovers near the lifted height over a stretch, the sign of ``foot`` flickers from
+    # node to node and the footprint breaks into islands a node or two wide; smoothing it over
+    # the slab (a normalised Gaussian, one node) keeps the footprint's edge where it clearly is.
+    inside_slab = slab.reshape(shape).astype(np.float64)
+    smooth = ndimage.gaussian_filter((foot * slab).reshape(shape), 1.0) / np.maximum(
+        ndimage.gaussian_filter(inside_slab, 1.0), 1e-6)
+    foot[slab] = smooth.ravel()[slab]
     if grow_into is not None:
         grown = np.zeros(phi.shape, bool)
         grown[slab] = _inside(*grow_into, c + 0.5 * tau * n)
@@ -233,9 +246,45 @@ def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, dep
         touching = np.unique(labels.ravel()[foot < 0])
         keep = np.isin(labels.ravel(), touching[touching > 0])
         foot = np.where(keep, np.minimum(foot, -0.5 * h), foot)
-    field = np.full(phi.shape, h)
-    field[slab] = np.maximum.reduce([-(phi[slab] + depth), phi[slab] - 2 * tau, foot[slab]])
-    return _marching_solid(field.reshape(shape), origin, h, "the footprint plug")
+
+    def solid(inside: np.ndarray, top: float, what: str) -> manifold3d.Manifold | None:
+        field = np.full(phi.shape, h)
+        field[slab] = np.maximum.reduce([-(phi[slab] + depth), phi[slab] - top, inside[slab]])
+        return _marching_solid(field.reshape(shape), origin, h, what)
+
+    # The plug stands half a node above the lip, so that where the lip cut a piece the plug
+    # overlaps what is left: no two faces of M_r's parts ever coincide.
+    return (solid(foot, 2 * tau + 0.5 * h, "the footprint plug"),
+            solid(-(foot + 0.25 * h), 2 * tau, "the footprint's lip") if with_lip else None)
+
+
+def _voids(solid: manifold3d.Manifold) -> list[manifold3d.Manifold]:
+    """The closed cavities inside ``solid`` (its inner shells), each as a solid."""
+    voids = []
+    for shell in solid.decompose():
+        if shell.volume() < 0:
+            v, f = _arrays(shell)
+            voids.append(_solid(v, f[:, ::-1], "a cavity"))
+    return voids
+
+
+def _new_voids(original: manifold3d.Manifold, region: manifold3d.Manifold, h: float) -> manifold3d.Manifold:
+    """The cavities that M_o ∪ M_r has and M_o has not (where M_r closes over a thin part of
+    M_o, a horn or the tip of a fin, and the tau-shell carved around it is left empty), grown by
+    half a grid node so that adding them to M_r leaves no face of theirs flush with M_o's or M_r's."""
+    old = _voids(original)
+    grown = []
+    for void in _voids(original + region):
+        if any((void ^ o).volume() > 0 for o in old):
+            continue
+        v, f = _arrays(void)
+        lo, hi = v.min(0) - 3 * h, v.max(0) + 3 * h
+        shape = _grid_shape(lo, hi, h / 2)
+        sd = _Distance(v, f, h / 4).grid(lo, h / 2, shape, 2 * h)[0]
+        piece = _marching_solid(sd - h / 2, lo, h / 2, "a grown cavity")
+        if piece is not None:
+            grown.append(piece)
+    return manifold3d.Manifold.batch_boolean(grown, manifold3d.OpType.Add) if grown else manifold3d.Manifold()
 
 
 def extract_region(aligned_reference_v, aligned_reference_f, original_v, original_f, operation: str = "insert",
@@ -301,17 +350,35 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
             "check the alignment and the operation, or lower tau")
 
     # ---------------------------- Plugs under each piece --------------------------------
-    margin = 0.5 * tau if operation == "insert" else -0.5 * tau
+    # insert: the footprint reaches out to where M_e stands 1.75 tau above M_o (lifted 1.5 tau,
+    # a quarter tau inside), and the piece's tapering lip beyond it (M_e between tau and 1.75 tau
+    # above M_o) is cut off: left on, that lip is a flap hovering over M_o with a slot under it, a
+    # sheet the union keeps and the geometry blend cannot lay onto M_e's single surface (the
+    # band folds there).  delete: the footprint is grown by tau / 2 instead, and has no lip.
+    lift, margin = (1.5 * tau, 0.25 * tau) if operation == "insert" else (2.0 * tau, -0.5 * tau)
     grow = None if operation == "insert" else (extra_v, extra_f)
     parts = []
     for piece in pieces:
-        plug = _footprint_plug(piece, base, tau, sink, margin, h, grow)
-        parts.append(piece if plug is None else piece + (extra ^ plug))
+        plug, lip = _footprint_plug(piece, base, tau, sink, lift, margin, h, grow, with_lip=operation == "insert")
+        if lip is not None:   # a piece that is all lip (a loose flap of fillet) goes entirely
+            kept = [p for p in (piece - lip).decompose() if p.volume() >= min_volume]
+            if not kept:
+                continue
+            piece = manifold3d.Manifold.batch_boolean(kept, manifold3d.OpType.Add)
+        if plug is not None:   # islands of footprint that hold none of the piece are noise
+            piece = manifold3d.Manifold.batch_boolean(
+                [piece] + [p for p in (extra ^ plug).decompose() if (p ^ piece).volume() > 0], manifold3d.OpType.Add)
+        parts.append(piece)
+    if not parts:
+        raise ExtractionError(f"the reference adds nothing thicker than {1.75 * tau:.4g} (1.75 tau) over the original: "
+                              "nothing to extract; check the alignment, or lower tau")
     region = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+    if operation == "insert":
+        region = region + _new_voids(_solid(ov, of, "the original mesh"), region, h)
     rv, rf = _arrays(region)
 
     # ---------------------------- Changed reference vertices ----------------------------
     to_original = _Distance(ov, of, tau / 4).unsigned(ev)[0]
     near_region = _Distance(rv, rf, tau / 4).unsigned(ev, band=sink + 3 * tau)[0]
     changed = (to_original > tau) & np.isfinite(near_region)
-    return Extraction(rv, rf, changed, operation, tau, sink, len(pieces))
+    return Extraction(rv, rf, changed, operation, tau, sink, len(parts))

@@ -116,3 +116,66 @@ def test_bad_input_raises(cylinder_insert):
         extract_region(np.zeros((0, 3)), np.zeros((0, 3), int), ov, of, "insert")
     with pytest.raises(ExtractionError, match="tau"):
         extract_region(ev, ef, ov, of, "insert", tau=-1.0)
+
+
+def _sheets_over(surface, merged, tau: float, near: np.ndarray, radius: float) -> np.ndarray:
+    """How many times the merged surface is crossed along each of ``surface``'s vertex normals,
+    from tau / 2 under the surface to 3 tau above it, at vertices within ``radius`` of ``near``."""
+    from cm_mitsuba.mesh import vertex_normals
+    from cm_mitsuba.render import ray_cast
+
+    v, f = surface
+    at = np.linalg.norm(v - near, axis=1) < radius
+    n = vertex_normals(v, f)[at]
+    origin, left = v[at] - 0.5 * tau * n, np.full(int(at.sum()), 3.5 * tau)
+    count = np.zeros(len(origin), int)
+    for _ in range(8):
+        hits, hit = ray_cast(*merged, origin, n)
+        t = np.einsum("ij,ij->i", hits - origin, n)
+        hit &= t < left
+        if not hit.any():
+            break
+        count += hit
+        step = np.where(hit, t + 1e-4 * tau, left)
+        origin, left = origin + step[:, None] * n, left - step
+    return count
+
+
+@pytest.mark.parametrize("name", ["sphere_cylinder_insert", "sphere_cone_insert", "box_sphere_insert"])
+def test_insertion_leaves_no_flap_over_the_original(name):
+    """The fillet's thin outer edge is cut off, not kept as a flap hovering over M_o.
+
+    M_e's smooth-union fillet meets M_o tangentially, so its outer edge lies between tau and
+    2 tau above M_o over a wide ring. Kept in M_r, it became a sheet hovering over M_o with a
+    slot under it (three surfaces along M_o's normal where M_e has one), which the geometry
+    blend cannot lay onto M_e and folds; the fidelity suite's spot-5 had such a flap over 35%
+    of M_o's surface around the seam.
+    """
+    e = procedural.builtin_case(name)
+    x = extract_region(*e.reference, *e.original, "insert")
+    merged = boolean_merge(e.original, (x.vertices, x.faces), "union")
+    sheets = _sheets_over(e.original, (merged.vertices, merged.faces), x.tau, e.seam_hint.point, e.edit_radius)
+    assert len(sheets) > 50
+    assert (sheets >= 3).mean() <= 0.01, np.bincount(sheets)
+    # ... while M_o ∪ M_r still reproduces the generated mesh
+    assert _iou(_solid(merged.vertices, merged.faces), _solid(*e.reference)) >= 0.98
+
+
+def test_cavities_that_the_union_would_close_are_filled():
+    """Where M_r closes over a thin part of M_o and leaves the shell carved around it empty,
+    M_o ∪ M_r would hold a sealed cavity; M_r takes it in. M_o's own cavities stay."""
+    from cm_mitsuba.extract import _new_voids
+
+    cube = manifold3d.Manifold.cube((1.0, 1.0, 1.0), True)
+    hood = manifold3d.Manifold.cube((0.6, 0.6, 0.6), True).translate((0.5, 0.5, 0.5))
+    hood = hood - manifold3d.Manifold.cube((0.4, 0.4, 0.4), True).translate((0.5, 0.5, 0.5))   # hollow
+    assert [s.volume() < 0 for s in (cube + hood).decompose()].count(True) == 1
+    filled = (cube + hood) + _new_voids(cube, hood, 0.02)
+    assert all(s.volume() > 0 for s in filled.decompose())
+    assert len(filled.decompose()) == 1
+    # what was empty is now solid, and nothing else grew beyond half a node
+    assert filled.volume() == pytest.approx((cube + hood).volume() + 0.4 ** 3 - 0.2 ** 3, rel=0.01)
+    hollow = cube - manifold3d.Manifold.cube((0.3, 0.3, 0.3), True)
+    assert _new_voids(hollow, hood, 0.02).volume() > 0           # the hood's cavity is new ...
+    kept = (hollow + hood) + _new_voids(hollow, hood, 0.02)
+    assert [s.volume() < 0 for s in kept.decompose()].count(True) == 1   # ... the cube's own one stays
