@@ -152,6 +152,9 @@ def edit(args: argparse.Namespace) -> dict:
         print(f"edit: wrote {len(result.files)} files and report.json to {out}")
         if "scene_edited" in result.report:
             print(f"edited scene: {result.report['scene_edited']}")
+        for stage in result.report.get("stages", {}).values():
+            for note in stage.get("notes", ()):
+                print(f"edit: note: {note}", file=sys.stderr)
     return result.report
 
 

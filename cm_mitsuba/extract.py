@@ -60,6 +60,9 @@ class Extraction:
     ``tau``             change threshold used, in M_o units.
     ``sink``            overlap depth used (see :func:`extract_region`).
     ``pieces``          number of connected changed pieces kept.
+    ``extra_genus``     how many more handles M_o ∪ M_r (M_o − M_r for a delete) has than
+                        M_e: tunnels that M_r leaves where it bridges over a thin part of
+                        M_o, which the geometry blend cannot lay onto M_e (0 when it is right).
     ==================  ===============================================================
     """
 
@@ -70,6 +73,7 @@ class Extraction:
     tau: float
     sink: float
     pieces: int
+    extra_genus: int = 0
 
     @property
     def volume(self) -> float:
@@ -78,7 +82,8 @@ class Extraction:
     def __repr__(self) -> str:
         return (f"Extraction({self.operation}, vertices={len(self.vertices)}, faces={len(self.faces)}, "
                 f"volume={self.volume:.4g}, pieces={self.pieces}, changed={int(self.changed_mask.sum())}/"
-                f"{len(self.changed_mask)}, tau={self.tau:.4g}, sink={self.sink:.4g})")
+                f"{len(self.changed_mask)}, tau={self.tau:.4g}, sink={self.sink:.4g}"
+                + (f", extra_genus={self.extra_genus}" if self.extra_genus else "") + ")")
 
 
 # ----------------------------------------------------------------------------------------
@@ -373,12 +378,15 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
         raise ExtractionError(f"the reference adds nothing thicker than {1.75 * tau:.4g} (1.75 tau) over the original: "
                               "nothing to extract; check the alignment, or lower tau")
     region = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+    original = _solid(ov, of, "the original mesh")
     if operation == "insert":
-        region = region + _new_voids(_solid(ov, of, "the original mesh"), region, h)
+        region = region + _new_voids(original, region, h)
+    edited = original + region if operation == "insert" else original - region
+    extra_genus = max(0, edited.genus() - _solid(ev, ef, "the aligned reference mesh").genus())
     rv, rf = _arrays(region)
 
     # ---------------------------- Changed reference vertices ----------------------------
     to_original = _Distance(ov, of, tau / 4).unsigned(ev)[0]
     near_region = _Distance(rv, rf, tau / 4).unsigned(ev, band=sink + 3 * tau)[0]
     changed = (to_original > tau) & np.isfinite(near_region)
-    return Extraction(rv, rf, changed, operation, tau, sink, len(parts))
+    return Extraction(rv, rf, changed, operation, tau, sink, len(parts), extra_genus)

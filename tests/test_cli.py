@@ -127,3 +127,21 @@ def test_command_timeout_leaves_no_process(tmp_path):
         run_command(["sh", "-c", f"{marker}; echo done > out.png"], tmp_path, 1.0, tmp_path / "out.png")
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert marker not in ps
+
+
+def test_edit_prints_every_stage_note(tmp_path, capsys, monkeypatch):
+    """What a stage noted (a re-oriented reference, a tunnel the extraction left) reaches the
+    terminal, not only report.json."""
+    import types
+
+    import cm_mitsuba.pipeline as pipeline
+
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"mesh": "builtin:cube", "operation": "insert"}))
+    report = {"stages": {"align": {"seconds": 0.1, "notes": ["reference: re-oriented 3 of 12 faces"]},
+                         "extract": {"seconds": 0.1, "notes": ["extraction: the edited mesh has 2 more handle(s)"]},
+                         "render": {"seconds": 0.1}}}
+    monkeypatch.setattr(pipeline, "run_edit", lambda *a, **k: types.SimpleNamespace(files=[], report=report))
+    assert main(["edit", str(spec), "--out", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err
+    assert "edit: note: reference: re-oriented 3 of 12 faces" in err and "edit: note: extraction: the edited" in err

@@ -18,7 +18,7 @@ import trimesh
 from cm_mitsuba import objects, procedural
 from cm_mitsuba.align import align_similarity
 from cm_mitsuba.boolean import boolean_merge, mesh_defects
-from cm_mitsuba.extract import Extraction, ExtractionError, extract_region
+from cm_mitsuba.extract import Extraction, ExtractionError, _arrays, extract_region
 
 
 def _solid(v, f) -> manifold3d.Manifold:
@@ -179,3 +179,18 @@ def test_cavities_that_the_union_would_close_are_filled():
     assert _new_voids(hollow, hood, 0.02).volume() > 0           # the hood's cavity is new ...
     kept = (hollow + hood) + _new_voids(hollow, hood, 0.02)
     assert [s.volume() < 0 for s in kept.decompose()].count(True) == 1   # ... the cube's own one stays
+
+
+def test_extra_genus_counts_the_tunnels_m_r_leaves_over_a_thin_part():
+    """A blob swallowing the middle of a thin fin: M_e has no handle, but M_r is M_e minus M_o's
+    tau-offset, so it keeps a slot round the fin that opens at both of the fin's sides; M_o ∪ M_r
+    has handles M_e has not, and the extraction says how many (fish-1's case in the fidelity suite).
+    A handle that M_e itself has is not counted."""
+    body = manifold3d.Manifold.sphere(1.0, 96)
+    fin = manifold3d.Manifold.cube((0.01, 0.8, 0.5), True).translate((0, 0, 1.05))
+    mo, me = body + fin, body + fin + manifold3d.Manifold.sphere(0.25, 64).translate((0, 0, 1.2))
+    x = extract_region(*_arrays(me), *_arrays(mo), "insert")
+    assert me.genus() == 0 and x.extra_genus >= 1 and f"extra_genus={x.extra_genus}" in repr(x)
+    handle = procedural.builtin_case("sphere_handle_insert")
+    y = extract_region(*handle.reference, *handle.original, "insert")
+    assert _solid(*handle.reference).genus() == 1 and y.extra_genus == 0 and "extra_genus" not in repr(y)

@@ -260,6 +260,7 @@ def test_pipeline_preserves_every_far_face_in_ply_and_glb(demo_run):
     out, result = demo_run
     report = json.loads((out / "report.json").read_text())
     assert any("re-oriented" in n for n in report["stages"]["align"]["notes"])   # the inside-out M_e
+    assert report["stages"]["extract"]["extra_genus"] == [0] and report["stages"]["extract"]["notes"] == []
     cube = load_object("builtin:cube")
     v, f = clean_mesh(cube.vertices, cube.faces)
     eps0 = json.loads((out / "geometry" / "geometry.json").read_text())["eps0"]
