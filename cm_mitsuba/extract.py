@@ -61,8 +61,9 @@ class Extraction:
     ``sink``            overlap depth used (see :func:`extract_region`).
     ``pieces``          number of connected changed pieces kept.
     ``extra_genus``     how many more handles M_o ∪ M_r (M_o − M_r for a delete) has than
-                        M_e: tunnels that M_r leaves where it bridges over a thin part of
-                        M_o, which the geometry blend cannot lay onto M_e (0 when it is right).
+                        M_e: a handle of M_o that the generated mesh lacks, or a tunnel M_r
+                        leaves over a thin part of M_o; the geometry blend cannot lay such a
+                        band onto M_e (0 when the topology agrees).
     ==================  ===============================================================
     """
 
@@ -215,13 +216,15 @@ def _marching_solid(values: np.ndarray, origin: np.ndarray, h: float, what: str)
 
 def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, depth: float, lift: float,
                     margin: float, h: float, grow_into: tuple[np.ndarray, np.ndarray] | None = None,
-                    with_lip: bool = False) -> tuple[manifold3d.Manifold | None, manifold3d.Manifold | None]:
+                    with_lip: bool = False, lift_into: "_Distance | None" = None
+                    ) -> tuple[manifold3d.Manifold | None, manifold3d.Manifold | None]:
     """The slab from ``depth`` under ``base``'s surface to 2 tau (and half a node) above it, over
     the edit's footprint on that surface, and (``with_lip``) the *lip*: the slab's part up to
     2 tau outside the footprint (else None).
 
     The footprint is where a surface point lifted ``lift`` along its normal lands inside
-    ``piece`` by more than ``margin`` (a negative margin: within -margin outside it).  With
+    ``piece`` (or the mesh of ``lift_into``) by more than ``margin`` (a negative margin: within
+    -margin outside it).  With
     ``grow_into`` it also takes every connected stretch where the point lifted tau / 2 lies
     inside that mesh (v, f): the thin fillet of a deleted part, thinner than tau, goes too.
     The lip reaches a quarter node into the footprint, so that what it cuts off a piece ends
@@ -235,15 +238,21 @@ def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, dep
     phi, nearest = phi.ravel(), nearest.ravel()
     slab = (phi > -depth - 2 * h) & (phi < 2 * tau + 3 * h) & (nearest >= 0)
     c, n = base.points[nearest[slab]], base.normals[nearest[slab]]
-    foot = np.full(phi.shape, h)
-    foot[slab] = _Distance(pv, pf, h / 2).signed(c + lift * n) + margin
-    # Where M_e hovers near the lifted height over a stretch, the sign of ``foot`` flickers from
-    # node to node and the footprint breaks into islands a node or two wide; smoothing it over
-    # the slab (a normalised Gaussian, one node) keeps the footprint's edge where it clearly is.
+    to_piece = lift_into or _Distance(pv, pf, h / 2)
     inside_slab = slab.reshape(shape).astype(np.float64)
-    smooth = ndimage.gaussian_filter((foot * slab).reshape(shape), 1.0) / np.maximum(
-        ndimage.gaussian_filter(inside_slab, 1.0), 1e-6)
-    foot[slab] = smooth.ravel()[slab]
+
+    def lifted(height: float, offset: float) -> np.ndarray:
+        # Where M_e hovers near the lifted height over a stretch, the sign flickers from node to
+        # node and the footprint breaks into islands a node or two wide; smoothing over the slab
+        # (a normalised Gaussian, one node) keeps its edge where it clearly is.
+        values = np.full(phi.shape, h)
+        values[slab] = to_piece.signed(c + height * n) + offset
+        smooth = ndimage.gaussian_filter((values * slab).reshape(shape), 1.0) / np.maximum(
+            ndimage.gaussian_filter(inside_slab, 1.0), 1e-6)
+        values[slab] = smooth.ravel()[slab]
+        return values
+
+    foot = lifted(lift, margin)
     if grow_into is not None:
         grown = np.zeros(phi.shape, bool)
         grown[slab] = _inside(*grow_into, c + 0.5 * tau * n)
@@ -259,8 +268,13 @@ def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, dep
 
     # The plug stands half a node above the lip, so that where the lip cut a piece the plug
     # overlaps what is left: no two faces of M_r's parts ever coincide.
+    if not with_lip:
+        return solid(foot, 2 * tau + 0.5 * h, "the footprint plug"), None
+    # The lip is only where the piece ends under lift + tau: a flap. Where it goes on above that
+    # (it closes over a thin part of M_o, the edge of a fin), cutting it would open a tunnel.
+    above = lifted(lift + tau, 0.0)
     return (solid(foot, 2 * tau + 0.5 * h, "the footprint plug"),
-            solid(-(foot + 0.25 * h), 2 * tau, "the footprint's lip") if with_lip else None)
+            solid(np.maximum(-(foot + 0.25 * h), -above), 2 * tau, "the footprint's lip"))
 
 
 def _voids(solid: manifold3d.Manifold) -> list[manifold3d.Manifold]:
@@ -362,9 +376,14 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
     # band folds there).  delete: the footprint is grown by tau / 2 instead, and has no lip.
     lift, margin = (1.5 * tau, 0.25 * tau) if operation == "insert" else (2.0 * tau, -0.5 * tau)
     grow = None if operation == "insert" else (extra_v, extra_f)
+    # insert: the lifted points are tested against M_e itself, not the piece: the piece is M_e
+    # minus a coarse offset of M_o, which round a thin part of M_o (a fin) is wider than the
+    # lift, and the plug then left the carved shell open there (tunnels through M_r).
+    lift_into = _Distance(ev, ef, h / 2) if operation == "insert" else None
     parts = []
     for piece in pieces:
-        plug, lip = _footprint_plug(piece, base, tau, sink, lift, margin, h, grow, with_lip=operation == "insert")
+        plug, lip = _footprint_plug(piece, base, tau, sink, lift, margin, h, grow, with_lip=operation == "insert",
+                                    lift_into=lift_into)
         if lip is not None:   # a piece that is all lip (a loose flap of fillet) goes entirely
             kept = [p for p in (piece - lip).decompose() if p.volume() >= min_volume]
             if not kept:

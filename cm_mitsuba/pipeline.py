@@ -262,9 +262,9 @@ def _run(spec: EditSpec, plan: Plan, out: Path, fast: bool, result: EditResult, 
         files.append(str(write_mesh(out / f"region_{op}.ply", part.vertices, part.faces)))
     region = ((parts[0].vertices, parts[0].faces) if len(parts) == 1
               else tuple((p.vertices, p.faces) for p in parts))
-    notes = [f"extraction: the edited mesh has {p.extra_genus} more handle(s) than the reference (M_r bridges over a "
-             "thin part of the original and leaves a tunnel under it); the blend keeps the Boolean's crease where "
-             "its band folds there" for p in parts if p.extra_genus]
+    notes = [f"extraction: the edited mesh has {p.extra_genus} more handle(s) than the reference (a handle of the "
+             "original that the generated mesh lacks, or a tunnel M_r leaves over a thin part of the original); "
+             "the blend keeps the Boolean's crease where its band folds there" for p in parts if p.extra_genus]
     stage("extract", t0, pieces=[p.pieces for p in parts], volumes=[p.volume for p in parts],
           extra_genus=[p.extra_genus for p in parts], notes=notes)
 

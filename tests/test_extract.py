@@ -181,16 +181,31 @@ def test_cavities_that_the_union_would_close_are_filled():
     assert [s.volume() < 0 for s in kept.decompose()].count(True) == 1   # ... the cube's own one stays
 
 
-def test_extra_genus_counts_the_tunnels_m_r_leaves_over_a_thin_part():
-    """A blob swallowing the middle of a thin fin: M_e has no handle, but M_r is M_e minus M_o's
-    tau-offset, so it keeps a slot round the fin that opens at both of the fin's sides; M_o ∪ M_r
-    has handles M_e has not, and the extraction says how many (fish-1's case in the fidelity suite).
-    A handle that M_e itself has is not counted."""
+def test_a_thin_part_swallowed_by_the_edit_leaves_no_tunnel():
+    """A ball swallowing the middle of a thin fin. M_r is M_e minus a coarse offset of M_o, which
+    round the fin is wider than the plug's lift; testing the lifted points against the piece left
+    that carved shell open where the fin leaves the ball, and M_o ∪ M_r had two handles M_e has
+    not (fish-1's and penguin-5's breaks in the fidelity suite). Against M_e it is refilled."""
     body = manifold3d.Manifold.sphere(1.0, 96)
     fin = manifold3d.Manifold.cube((0.01, 0.8, 0.5), True).translate((0, 0, 1.05))
     mo, me = body + fin, body + fin + manifold3d.Manifold.sphere(0.25, 64).translate((0, 0, 1.2))
     x = extract_region(*_arrays(me), *_arrays(mo), "insert")
-    assert me.genus() == 0 and x.extra_genus >= 1 and f"extra_genus={x.extra_genus}" in repr(x)
+    edited = mo + _solid(x.vertices, x.faces)
+    assert me.genus() == 0 and edited.genus() == 0 and x.extra_genus == 0 and "extra_genus" not in repr(x)
+    assert _iou(edited, me) >= 0.99
+
+
+def test_extra_genus_counts_handles_the_reference_lacks():
+    """The count compares with M_e, not with zero: a handle M_e has is not counted (the handle
+    insert), one that M_o ∪ M_r has and M_e not is (here M_o's own ring, which the generated mesh
+    dropped)."""
     handle = procedural.builtin_case("sphere_handle_insert")
     y = extract_region(*handle.reference, *handle.original, "insert")
-    assert _solid(*handle.reference).genus() == 1 and y.extra_genus == 0 and "extra_genus" not in repr(y)
+    assert _solid(*handle.reference).genus() == 1 and y.extra_genus == 0
+    body = manifold3d.Manifold.sphere(1.0, 96)
+    ring = (manifold3d.Manifold.cylinder(0.2, 0.5, 0.5, 64) - manifold3d.Manifold.cylinder(0.2, 0.3, 0.3, 64)
+            ).translate((0, 0, -0.1)).rotate((90, 0, 0)).translate((1.3, 0, 0))
+    mo = body + ring
+    me = body + manifold3d.Manifold.cylinder(0.6, 0.2, 0.2, 48).translate((0, 0, 0.8))
+    x = extract_region(*_arrays(me), *_arrays(mo), "insert")
+    assert mo.genus() == 1 and me.genus() == 0 and x.extra_genus == 1 and "extra_genus=1" in repr(x)
