@@ -21,7 +21,8 @@ outward-oriented solid M_r that a Boolean with M_o turns into the edit:
 "More than ``tau`` outside" is a Boolean with the ``tau``-offset surface of the other mesh
 (marching cubes of its distance field); pieces smaller than ``min_volume`` are noise and
 dropped.  The footprint test lifts each slab point to its closest surface point plus
-2 ``tau`` along the normal and asks whether that lands inside the piece.  Distances come
+1.5 ``tau`` (insert, inside M_e by a quarter ``tau``) or 2 ``tau`` (delete, inside the piece
+or within ``tau / 2`` of it) along the normal.  Distances come
 from dense surface samples (k-d tree) with libigl's fast winding number for the sign.
 Solids are manifold3d Booleans in float64.
 """
@@ -220,7 +221,7 @@ def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, dep
                     ) -> tuple[manifold3d.Manifold | None, manifold3d.Manifold | None]:
     """The slab from ``depth`` under ``base``'s surface to 2 tau (and half a node) above it, over
     the edit's footprint on that surface, and (``with_lip``) the *lip*: the slab's part up to
-    2 tau outside the footprint (else None).
+    2 tau outside the footprint, where the mesh tested ends below ``lift`` + tau (else None).
 
     The footprint is where a surface point lifted ``lift`` along its normal lands inside
     ``piece`` (or the mesh of ``lift_into``) by more than ``margin`` (a negative margin: within
@@ -238,7 +239,7 @@ def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, dep
     phi, nearest = phi.ravel(), nearest.ravel()
     slab = (phi > -depth - 2 * h) & (phi < 2 * tau + 3 * h) & (nearest >= 0)
     c, n = base.points[nearest[slab]], base.normals[nearest[slab]]
-    to_piece = lift_into or _Distance(pv, pf, h / 2)
+    tested = lift_into or _Distance(pv, pf, h / 2)
     inside_slab = slab.reshape(shape).astype(np.float64)
 
     def lifted(height: float, offset: float) -> np.ndarray:
@@ -246,7 +247,7 @@ def _footprint_plug(piece: manifold3d.Manifold, base: _Distance, tau: float, dep
         # node and the footprint breaks into islands a node or two wide; smoothing over the slab
         # (a normalised Gaussian, one node) keeps its edge where it clearly is.
         values = np.full(phi.shape, h)
-        values[slab] = to_piece.signed(c + height * n) + offset
+        values[slab] = tested.signed(c + height * n) + offset
         smooth = ndimage.gaussian_filter((values * slab).reshape(shape), 1.0) / np.maximum(
             ndimage.gaussian_filter(inside_slab, 1.0), 1e-6)
         values[slab] = smooth.ravel()[slab]
@@ -401,7 +402,8 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
     if operation == "insert":
         region = region + _new_voids(original, region, h)
     edited = original + region if operation == "insert" else original - region
-    extra_genus = max(0, edited.genus() - _solid(ev, ef, "the aligned reference mesh").genus())
+    reference = extra if operation == "insert" else _solid(ev, ef, "the aligned reference mesh")
+    extra_genus = max(0, edited.genus() - reference.genus())
     rv, rf = _arrays(region)
 
     # ---------------------------- Changed reference vertices ----------------------------
