@@ -431,7 +431,7 @@ def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: S
     points, r0, r1 = seam                   # after the smoothing, so it cannot leak toward the seam
     near_seam = np.clip((r1 - cKDTree(points).query(v[idx])[0]) / (r1 - r0), 0.0, 1.0)
     w[idx] = np.maximum(w[idx], near_seam * near_seam * (3.0 - 2.0 * near_seam))
-    on_boolean = boolean.closest(v[idx])[2]
+    on_boolean = boolean.along(v[idx], vertex_normals(v, faces)[idx])
     v[idx] = (1.0 - w[idx, None]) * on_boolean + w[idx, None] * v[idx]
     return v
 
@@ -483,10 +483,15 @@ def broken_faces(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray) -> n
 
     in_band = free[faces].any(axis=1)
     bad = _crossing(vertices, faces, in_band)
-    angles = dihedral_angles(vertices, faces)
+    # every edge of a band face lies between faces that touch the band's vertices: only those are read
+    touched = np.zeros(len(vertices), bool)
+    touched[faces[in_band].ravel()] = True
+    near = np.flatnonzero(touched[faces].any(axis=1))
+    angles = dihedral_angles(vertices, faces[near])
     folded = angles.edges[angles.degrees > FOLD_DEGREES]
     if len(folded):
-        hit = isin(faces, folded).sum(axis=1) >= 2
+        hit = np.zeros(len(faces), bool)
+        hit[near[isin(faces[near], folded).sum(axis=1) >= 2]] = True
         bad |= hit & in_band
     return bad
 

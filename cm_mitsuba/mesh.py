@@ -117,6 +117,26 @@ class Surface:
         """(N,) distance from each point to the surface."""
         return np.sqrt(self.closest(points)[0])
 
+    def along(self, points: np.ndarray, directions: np.ndarray, reach: float = 4.0) -> np.ndarray:
+        """(N,3): each point moved onto the surface along its line ``directions`` (either way, the
+        nearer hit), or to its closest point where the line meets the surface only farther than
+        ``reach`` times the closest distance. Closest points collapse every point above a convex
+        edge of a faceted surface onto that edge; along a smooth field of directions neighbours
+        stay neighbours."""
+        p = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+        d = np.ascontiguousarray(directions, np.float64).reshape(-1, 3)
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+        sq, _, closest = self.closest(p)
+        limit = reach * np.sqrt(sq) + 1e-12
+        best, out = np.full(len(p), np.inf), closest.copy()
+        for sign in (1.0, -1.0):
+            _, t, _ = self._tree.intersect_ray_first(self.vertices, self.faces, p, sign * d)
+            t = np.where(np.isfinite(t), t, np.inf)
+            take = (t < best) & (t <= limit)
+            out[take] = p[take] + sign * t[take, None] * d[take]
+            best = np.where(take, t, best)
+        return out
+
     def __repr__(self) -> str:
         return f"Surface(vertices={len(self.vertices)}, faces={len(self.faces)})"
 

@@ -116,8 +116,10 @@ def chamfer_distance(vertices_a, faces_a, vertices_b, faces_b, samples: int = 10
 #  The band against the reference (tessellation-independent)
 # ----------------------------------------------------------------------------
 
-#: M_e within this (x diagonal) of M_o counts as the same surface
+#: M_e within this (x diagonal) of M_o, and its face turned by less than COINCIDENT_DEGREES from
+#: M_o's there, counts as the same surface
 COINCIDENT = 0.002
+COINCIDENT_DEGREES = 5.0
 
 
 def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -147,17 +149,23 @@ def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: i
     ``normal_p95`` / ``normal_mean``: degrees between the band's face normal and the
     reference's interpolated vertex normal at the closest point; ``chamfer``: mean distance to
     the reference's surface (x the original's diagonal); ``coincident_mean``: where the
-    reference's closest point lies on the original (``COINCIDENT``), degrees between the
-    band's normal and the normal of the original's face there: the band should reproduce those
-    faces, and a verbatim copy scores 0 (against interpolated vertex normals it scored the
-    original's own faceting, 1.7 deg on the built-in cube). ``reference`` is
+    reference coincides with the original (its closest point within ``COINCIDENT`` of the
+    original, its face there turned by less than ``COINCIDENT_DEGREES`` from the original's),
+    degrees between the band's normal and the normal of the original's face there: the band
+    should reproduce those faces, and a verbatim copy scores 0 (against interpolated vertex
+    normals it scored the original's own faceting, 1.7 deg on the built-in cube).
+    ``near_original_mean``: the same where the reference only lies within ``COINCIDENT`` of the
+    original, whatever its orientation: that takes in a fillet's foot, which meets M_o
+    tangentially but turns away from it (on the fidelity suite M_e's own normals there are
+    4-16 deg from M_o's), where the band should follow M_e. ``reference`` is
     ``(vertices, faces, vertex normals)``, ``original`` ``(vertices, faces)``.
     """
     from .mesh import face_normals, sample_surface
 
     nan = float("nan")
     if not band.any():
-        return {"normal_p95": nan, "normal_mean": nan, "chamfer": nan, "coincident_mean": nan}
+        return {"normal_p95": nan, "normal_mean": nan, "chamfer": nan, "coincident_mean": nan,
+                "near_original_mean": nan}
     ref_v, ref_f, ref_n = reference
     o_v, o_f = original
     diag = _diagonal(o_v)
@@ -167,10 +175,17 @@ def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: i
     dist, face, bary, on_ref = closest_points(s.points, ref_v, ref_f)
     dev = _angles(n, np.einsum("nk,nkd->nd", bary, ref_n[ref_f[face]]))
     d_eo, face_o, _, _ = closest_points(on_ref, o_v, o_f)
-    same = d_eo < COINCIDENT * diag
-    coincident = _angles(n[same], face_normals(o_v, o_f)[face_o[same]]).mean() if same.sum() >= 20 else nan
+    o_n = face_normals(o_v, o_f)[face_o]
+    near = d_eo < COINCIDENT * diag
+    same = near & (_angles(face_normals(ref_v, ref_f)[face], o_n) < COINCIDENT_DEGREES)
+    to_original = _angles(n, o_n)
+
+    def mean_over(where: np.ndarray) -> float:
+        return float(to_original[where].mean()) if where.sum() >= 20 else nan
+
     return {"normal_p95": float(np.percentile(dev, 95)), "normal_mean": float(dev.mean()),
-            "chamfer": float(dist.mean() / diag), "coincident_mean": float(coincident)}
+            "chamfer": float(dist.mean() / diag), "coincident_mean": mean_over(same),
+            "near_original_mean": mean_over(near)}
 
 
 # ----------------------------------------------------------------------------

@@ -49,6 +49,24 @@ def test_surface_answers_like_a_one_off_query():
     assert "faces=1280" in repr(surface)
 
 
+def test_surface_along_a_normal_field_keeps_points_above_a_convex_edge_apart():
+    """Points outside a cube's edge all have the edge as their closest point; moved along a smooth
+    field of directions (a rounded edge's normals, their centre inside the cube) they land on the
+    two faces, in order, where the line meets the surface."""
+    box = trimesh.creation.box((2.0, 2.0, 2.0))
+    surface = Surface(box.vertices, box.faces)
+    theta = np.radians(np.linspace(35.0, 55.0, 9))
+    direction = np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=1)
+    p = np.array([0.9, 0.9, 0.25]) + 0.2 * direction
+    assert np.ptp(surface.closest(p)[2][:, :2], axis=0).max() < 1e-12      # all collapse onto the edge
+    q = surface.along(p, direction)
+    assert surface.distance(q).max() < 1e-7
+    assert np.all(np.diff(q[:, 1] - q[:, 0]) > 0.004)                        # apart, in order
+    assert np.allclose(np.cross(q - p, direction), 0.0, atol=1e-7)          # on each point's line
+    far = surface.along(np.array([[3.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    assert np.allclose(far, [[1.0, 0.0, 0.0]])                               # misses: the closest point
+
+
 def test_isin_matches_numpy():
     rng = np.random.default_rng(7)
     values, test = rng.integers(0, 2 ** 40, (300, 3)), rng.integers(0, 2 ** 40, 500)

@@ -125,3 +125,22 @@ def test_band_figures_score_a_verbatim_copy_of_the_original_zero_where_it_coinci
     assert copy["normal_mean"] > 5.0            # the reference's interpolated normals still see the facets
     moved = v + 0.03 * np.sin(7 * v[:, [1, 2, 0]])
     assert band_figures(moved, f, band, reference, (v, f), samples=4000)["coincident_mean"] > 1.0
+
+
+def test_a_fillet_foot_near_the_original_is_not_where_the_reference_coincides_with_it():
+    """A reference that leaves M_o at 10 deg lies within COINCIDENT of it along a strip by the
+    crease; there the band should follow the reference, so following it scores 0 where the
+    reference coincides with M_o (the flat half) and only ``near_original_mean`` sees the strip."""
+    from cm_mitsuba.metrics import band_figures
+
+    x, y = np.meshgrid(np.linspace(0, 1, 41), np.linspace(0, 1, 41), indexing="ij")
+    flat = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    i = np.arange(40)[:, None] * 41 + np.arange(40)[None, :]
+    f = np.concatenate([np.stack([i, i + 41, i + 1], -1).reshape(-1, 3),
+                        np.stack([i + 1, i + 41, i + 42], -1).reshape(-1, 3)])
+    bent = flat.copy()
+    bent[:, 2] = np.tan(np.radians(10.0)) * np.maximum(bent[:, 0] - 0.5, 0.0)
+    reference = (bent, f, vertex_normals(bent, f))
+    follows = band_figures(bent, f, np.ones(len(f), bool), reference, (flat, f), samples=20_000)
+    assert follows["coincident_mean"] == pytest.approx(0.0, abs=1e-6)
+    assert follows["near_original_mean"] > 0.1

@@ -26,9 +26,11 @@ Geometry (all lengths relative to M_o's bounding-box diagonal):
   from M_o where it should coincide with it, a floor under the band figures.
 * ``dihedral_seam_max``: largest dihedral angle of the result within 2% of V_in, next to
   ``reference_dihedral_seam_max``, M_e's own there, and the Boolean's.
-* ``coincident_deviation_mean``: where M_e coincides with M_o inside the band (within 0.2%),
-  the mean angle between the result's face normals and those of M_o's faces there (the band
-  must not damage it; a verbatim copy scores 0).
+* ``coincident_deviation_mean``: where M_e coincides with M_o inside the band (within 0.2% of
+  the diagonal, its faces within 5 deg of M_o's), the mean angle between the result's face
+  normals and those of M_o's faces there (the band must not damage it; a verbatim copy scores
+  0). ``near_original_deviation_mean``: the same wherever M_e lies within 0.2% of M_o, a
+  fillet's foot included (the definition before round 8: see docs/geometry_fidelity.md).
 * ``removed_volume``: share of M_o's volume the edit removed (deletions remove a part).
 
 Texture (close-up renders of the GLB and of M_o under the same lights, from ``views`` views
@@ -100,6 +102,9 @@ class CaseFiles:
         return f"CaseFiles({str(self.folder)!r})"
 
 
+_FIGURE_NAMES = {"coincident_mean": "coincident_deviation_mean", "near_original_mean": "near_original_deviation_mean"}
+
+
 def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20_000, seed: int = 0) -> dict:
     """The geometry figures of one run (see the module docstring), from its files."""
     v_o, f_o = clean_mesh(original.vertices, original.faces)
@@ -131,8 +136,7 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
     for name, mesh in (("", fused), ("boolean_", boolean)):
         band = band_faces(mesh.vertices, mesh.faces, seam, eps1)
         figures = band_figures(mesh.vertices, mesh.faces, band, (ref_v, ref_f, ref_n), orig, samples, seed)
-        out.update({f"{name}band_{k}" if k != "coincident_mean" else f"{name}coincident_deviation_mean": val
-                    for k, val in figures.items()})
+        out.update({name + _FIGURE_NAMES.get(k, f"band_{k}"): val for k, val in figures.items()})
     out["band_chamfer_ratio"] = out["band_chamfer"] / max(out["boolean_band_chamfer"], 1e-12)
     # Where the band meets the frozen surface (its outer fifth) the result must be M_o; a reference
     # that does not lie on M_o there (a coarse re-meshing of thin parts) sets a floor under every

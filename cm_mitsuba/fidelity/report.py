@@ -31,6 +31,7 @@ HEADLINE = (
     ("geometry.reference_dihedral_seam_max", "M_e's seam dihedral max (deg)", "info"),
     ("geometry.boolean_dihedral_seam_max", "Boolean seam dihedral max (deg)", "info"),
     ("geometry.coincident_deviation_mean", "deviation where M_e = M_o (deg)", "high"),
+    ("geometry.near_original_deviation_mean", "deviation where M_e is near M_o (deg)", "info"),
     ("geometry.reference_ring_deviation", "M_e off M_o at the band's edge (deg)", "info"),
     ("geometry.self_intersecting_pairs", "self-intersecting pairs", "high"),
     ("geometry.removed_volume", "removed volume", "info"),
