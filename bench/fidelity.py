@@ -30,7 +30,7 @@ SHARED = Path(os.environ.get("CM_MITSUBA_SHARED_MESHES", ROOT.parent / "shared" 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="the three-case subset")
-    p.add_argument("--fast", action="store_true", help="reduced iterations and resolutions")
+    p.add_argument("--fast", action="store_true", help="reduced iterations, resolutions and close-up samples (a smoke run)")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "fidelity")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per case")
@@ -67,24 +67,25 @@ def main(argv=None) -> dict:
 
 def remeasure(folder: Path, scorers: tuple[str, ...]) -> dict:
     """Measure every finished case under ``folder`` again (current metrics code, same files)."""
-    from cm_mitsuba.fidelity.metrics import case_metrics
+    from cm_mitsuba.fidelity.metrics import FAST_CLOSEUPS, case_metrics
     from cm_mitsuba.fidelity.report import contact_row, load_records, write_summary
     from cm_mitsuba.fidelity.scorers import load_scorers
     from cm_mitsuba.io import load_object, write_json
 
     start = time.perf_counter()
     loaded, skipped = load_scorers(list(scorers))
+    previous = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else {}
+    closeups = FAST_CLOSEUPS if previous.get("suite", {}).get("fast") else {}     # as the run measured them
     records = []
     for record in load_records(folder):
         if record.get("status") in ("ok", "rejected"):
             case = Path(record["folder"])
             mesh = json.loads((case / "report.json").read_text())["spec"]["mesh"]
-            figures, renders = case_metrics(case, load_object(mesh), scorers=loaded)
+            figures, renders = case_metrics(case, load_object(mesh), scorers=loaded, **closeups)
             figures["quality"]["skipped"] = skipped
             record.update(metrics=figures, row=str(contact_row(case, renders)))
             write_json(case / "case.json", record)
         records.append(record)
-    previous = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else {}
     keep = {k: previous[k] for k in ("runner", "ran", "skipped", "seconds", "config", "suite") if k in previous}
     summary_path, _ = write_summary(folder, records, {**keep, "remeasured": True})
     return report(json.loads(summary_path.read_text()), time.perf_counter() - start, folder)

@@ -107,12 +107,13 @@ def run_case(spec_path: str, folder: str, fast: bool = False, metrics: bool = Tr
             report = json.loads((folder_path / "report.json").read_text())
         record["stages"] = {k: v.get("seconds") for k, v in report.get("stages", {}).items()}
         if metrics:
-            from .fidelity.metrics import case_metrics
+            from .fidelity.metrics import FAST_CLOSEUPS, case_metrics
             from .fidelity.report import contact_row
             from .fidelity.scorers import load_scorers
 
             loaded, skipped = load_scorers(list(scorers))
-            figures, renders = case_metrics(folder_path, load_object(spec.mesh), scorers=loaded)
+            figures, renders = case_metrics(folder_path, load_object(spec.mesh), scorers=loaded,
+                                            **(FAST_CLOSEUPS if fast else {}))
             figures["quality"]["skipped"] = skipped
             record["metrics"] = figures
             record["row"] = str(contact_row(folder_path, renders))

@@ -47,14 +47,19 @@ def _faded(kept: np.ndarray, generated: np.ndarray, off: np.ndarray) -> np.ndarr
 
 def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
                  reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
-                 texture_size: int = 1024, samples: int = 4000, seed: int = 0,
+                 texture_size: int = 1024, samples: int = 16000, seed: int = 0,
                  blend: float = 0.01, on_original: float = 0.002, image_projection: tuple | None = None,
                  palette: float | None = 0.3, image_views: int = 6,
                  image_size: int = 128) -> tuple[list[TexturedMesh], dict]:
     """Harmonise and bake M_t^new; write ``fused.glb`` and the atlas into ``out``.
 
     New surface within ``on_original`` (x diagonal) of M_o keeps M_o's texture exactly;
-    beyond, M_e's colours fade in over ``blend`` and harmonisation acts with them.
+    beyond, M_e's colours fade in over ``blend`` and harmonisation acts with them, through a
+    residual field fitted at ``samples`` points of M_t^new (each step draws fixed-size batches
+    from them, so more cost little). With 4000 the residual was free between the few samples
+    along an inserted part's foot and the boundary term left saturated speckles there in the
+    bake (the demo's cylinder: ``albedo_speckle`` 0.0071, against 0.0037 for the colours before
+    harmonisation and 0.0027 with 16000).
     ``image_projection=(edited_image, view)`` takes the new region's initial base
     colour from the edited reference image where the camera sees it (M_e's colours
     elsewhere), instead of from M_e alone. With ``config.theta_image`` > 0, ``image_views``

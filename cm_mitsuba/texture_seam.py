@@ -15,6 +15,8 @@ a label pass says which pixels show the new material. From these:
   across the part's foot, where the result's surface leaves M_o (:func:`departed`: where the
   new colours take over from M_o's texture), shaded and as albedo (``foot_albedo_*``, the
   material alone: the part's shadow and shading left out). ``docs/texture_seam.md`` says why;
+* :func:`speckle_share`: the share of the new material's pixels that are isolated dots of
+  another colour in the albedo pass (``albedo_speckle``), which no figure across a boundary sees;
 * :func:`delta_e_map`: a per-pixel CIEDE2000 map of the result against the original.
 
 The texture stage reports these for every edit, ``cm-mitsuba metrics`` for a GLB, and the
@@ -165,6 +167,39 @@ def _boundary_figures(renders: list[dict], inside, image: str) -> dict:
             "ring_gap_added": _largest([g - o for g, o in zip(gaps, gaps_orig)])}
 
 
+#: A speckle pixel differs from the median of its 5x5 neighbourhood by more than SPECKLE_DE (CIEDE2000)
+#: and is within SPECKLE_NEAR of fewer than three of its 8 neighbours: an isolated dot, not an edge.
+SPECKLE_DE, SPECKLE_NEAR = 10.0, 5.0
+
+
+def speckle_share(renders: list[dict], key: str = "after_albedo") -> float:
+    """Share of the new material's interior pixels (all 8 neighbours new and on the surface) that
+    are isolated dots of another colour in ``key`` (default the albedo pass): what a bake does
+    where its colour field is free between the samples it was fitted to. Edges of the texture
+    itself are not dots (their pixels have similar neighbours along the edge); a clean
+    generated texture scores a few thousandths, from the corners of its pattern."""
+    dots = inner = 0
+    for render in renders:
+        lab = lab_from_srgb(render[key][..., :3])
+        new = render["new"] & render["covered"]
+        h, w = new.shape
+        padded, inside = np.pad(lab, ((1, 1), (1, 1), (0, 0)), mode="edge"), np.pad(new, 1)
+        similar, neighbours = np.zeros((h, w), int), np.zeros((h, w), int)
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if dy == dx == 1:
+                    continue
+                ok = inside[dy:dy + h, dx:dx + w]
+                de = delta_e2000(lab, padded[dy:dy + h, dx:dx + w])
+                similar += ok & (de < SPECKLE_NEAR)
+                neighbours += ok
+        median = np.stack([ndimage.median_filter(lab[..., c], size=5) for c in range(3)], axis=-1)
+        interior = new & (neighbours == 8)
+        dots += int((interior & (delta_e2000(lab, median) > SPECKLE_DE) & (similar < 3)).sum())
+        inner += int(interior.sum())
+    return dots / inner if inner else float("nan")
+
+
 def seam_figures(renders: list[dict]) -> dict:
     """Image-space seam figures over all close-up renders (see the module docstring): across the
     preserved/new material boundary (``seam_*``, ``ring_gap*``), and across the foot where the
@@ -179,6 +214,7 @@ def seam_figures(renders: list[dict]) -> dict:
     out.update({f"seam_albedo_{k}": seam_albedo[k] for k in ("de_median", "de_p95", "ring_gap_added")})
     out.update({f"foot_{k}": foot[k] for k in ("pixel_pairs", "de_median", "de_p95", "ring_gap_added")})
     out.update({f"foot_albedo_{k}": albedo[k] for k in ("de_median", "de_p95", "ring_gap", "ring_gap_added")})
+    out["albedo_speckle"] = speckle_share(renders)
     return out
 
 

@@ -300,3 +300,28 @@ def test_foot_figures_read_where_the_surface_leaves_the_original():
     dark = np.where(off[..., None], grey(0.25), grey(0.5))      # the part darker from its foot on
     fig = seam_figures([dict(render, after_albedo=dark, after=dark)])
     assert fig["foot_albedo_ring_gap_added"] < -10 and fig["foot_pixel_pairs"] > 0
+
+
+def test_speckle_share_sees_dots_not_edges():
+    """A new region striped and checkered (edges, corners) scores near 0; the same with a few
+    isolated dots of another colour (what a bake left free between its samples shows) scores
+    their share."""
+    from scipy import ndimage
+
+    from cm_mitsuba.texture_seam import speckle_share
+
+    n = 128
+    y, x = np.mgrid[:n, :n]
+    new = (x > 8) & (x < 120) & (y > 8) & (y < 120)
+    checker = ((x // 16 + y // 16) % 2).astype(np.float32)
+    clean = np.stack([0.2 + 0.6 * checker, 0.3 * np.ones_like(checker), 0.8 - 0.6 * checker], axis=-1)
+    render = {"new": new, "covered": np.ones((n, n), bool), "after_albedo": clean}
+    assert speckle_share([render]) < 0.005
+    dotted = clean.copy()
+    rng = np.random.default_rng(0)
+    rows, cols = rng.integers(12, 116, 40), rng.integers(12, 116, 40)
+    dotted[rows, cols] = [1.0, 1.0, 0.0]                      # saturated yellow, one pixel each
+    interior = ndimage.binary_erosion(new, np.ones((3, 3), bool))
+    dots = len({(r, c) for r, c in zip(rows.tolist(), cols.tolist())})
+    assert speckle_share([dict(render, after_albedo=dotted)]) == pytest.approx(dots / interior.sum(), rel=0.1)
+    assert np.isnan(speckle_share([dict(render, new=np.zeros((n, n), bool))]))

@@ -11,9 +11,9 @@ import pytest
 from cm_mitsuba.align import AlignmentError
 from cm_mitsuba.backends import BackendError
 from cm_mitsuba.cli import main
-from cm_mitsuba.io import InputError, read_image
+from cm_mitsuba.io import InputError
 from cm_mitsuba.pipeline import run_edit
-from cm_mitsuba.spec import Backend, Camera, EditSpec, SpecError, load_spec
+from cm_mitsuba.spec import Backend, Camera, EditSpec, SpecError
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 FAST = dict(fast=True, progress=False)
@@ -22,27 +22,6 @@ FAST = dict(fast=True, progress=False)
 def _small(spec: EditSpec, size: int = 96) -> EditSpec:
     spec.camera = Camera(spec.camera.origin, spec.camera.target, spec.camera.up, spec.camera.fov, size, size)
     return spec
-
-
-@pytest.mark.parametrize("name", ["insert", "delete", "replace", "drag"])
-def test_scene_runs_end_to_end(name, tmp_path):
-    import mitsuba as mi
-    import trimesh
-
-    mi.load_file(str(SCENES / name / "scene.xml"), spp=1, res=16)  # the scene itself stays loadable
-    before = {p: p.read_bytes() for p in (SCENES / "assets").iterdir()}
-    result = run_edit(load_spec(SCENES / name / "edit.json"), tmp_path, **FAST)
-    stages = result.report["stages"]
-    assert list(stages) == ["render", "edit", "lift", "align", "extract", "geometry", "texture", "pictures"]
-    assert stages["geometry"]["watertight"] and stages["geometry"]["self_intersecting_pairs"] == 0
-    assert stages["geometry"]["dihedral_seam_max"] < stages["geometry"]["boolean_dihedral_seam_max"]
-    glb = trimesh.load(tmp_path / "fused.glb", force="scene")
-    assert {"preserved", "new"} <= set(glb.geometry)
-    edited, reference = read_image(tmp_path / "edited.png"), read_image(tmp_path / "reference.png")
-    assert edited.shape == reference.shape and np.abs(edited - reference).mean() > 1e-3
-    for png in ("after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png"):
-        assert read_image(tmp_path / png).std() > 0.01
-    assert {p: p.read_bytes() for p in (SCENES / "assets").iterdir()} == before  # inputs untouched
 
 
 def test_cli_edit_json_and_exit_codes(tmp_path, capsys):

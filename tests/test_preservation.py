@@ -195,7 +195,10 @@ def test_core_geometry_tests_pass_with_the_other_manifold3d(tmp_path):
     """Run this module and the Boolean tests against the other major manifold3d release (installed
     into a scratch folder that shadows the locked one). Skipped when the registry is unreachable.
     The guard's tests (a monkeypatched blend, whatever the Boolean) are left out: a minute of the
-    suite's budget that tests nothing about the library."""
+    suite's budget that tests nothing about the library; so are the tests of the whole
+    pipeline's run, whose only library-dependent part is the Boolean that the tests here check
+    face by face (the blend freezes, and the GLB writes, what the Boolean kept verbatim, with any
+    library)."""
     target = tmp_path / "site"
     pip = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check",
                           "--no-deps", "--target", str(target), OTHER_MANIFOLD],
@@ -209,7 +212,7 @@ def test_core_geometry_tests_pass_with_the_other_manifold3d(tmp_path):
     assert str(target) in probe.stdout, probe.stdout + probe.stderr     # the scratch copy shadows the lock's
     assert probe.stdout.split()[-1] == OTHER_MANIFOLD.split("==")[-1]
     run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                          "-m", "not slow and not guard",
+                          "-m", "not slow and not guard", "-k", "not (test_pipeline_preserves or test_the_demo_bake)",
                           str(ROOT / "tests" / "test_preservation.py"), str(ROOT / "tests" / "test_boolean.py")],
                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
@@ -405,3 +408,13 @@ def test_an_optimisation_that_made_the_band_worse_keeps_the_warm_start(monkeypat
                                             BlendConfig(iterations=20, progress=False))
     assert blend.attempts[0]["settings"] == {"iterations": 0} and blend.attempts[0]["kept"]
     assert not blend.rejected and np.allclose(blend.frame.to_unit(blend.vertices), warm[0], atol=1e-9)
+
+
+def test_the_demo_bake_is_not_speckled_at_the_foot(demo_run):
+    """The texture report measures isolated dots of another colour in the albedo renders of the
+    GLB (the bake's residual field left free between its samples at the inserted part's foot
+    speckled the demo's cylinder: 0.0071 of the new material's pixels at full settings against
+    0.0027 now, docs/texture_seam.md). At the test's fast settings the clean figure is ~0.012."""
+    out, _ = demo_run
+    texture = json.loads((out / "report.json").read_text())["stages"]["texture"]
+    assert 0.0 <= texture["rendered_albedo_speckle"] < 0.015

@@ -13,10 +13,12 @@ import mitsuba as mi
 
 from cm_mitsuba.color import to_linear
 from cm_mitsuba.io import read_image
+from cm_mitsuba.pipeline import run_edit
 from cm_mitsuba.scene import load_scene, object_mask, scene_object, shape_elements
 from cm_mitsuba.spec import SpecError, load_spec, spec_from_dict
 
-ASSETS = Path(__file__).resolve().parents[1] / "scenes" / "assets"
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+ASSETS = SCENES / "assets"
 
 SCENE = """<scene version="3.0.0">
     <default name="res" value="64"/>
@@ -177,3 +179,24 @@ def test_example_scenes_load_and_name_their_objects():
     # Bob's material in the first scene is a bitmap inside a two-sided diffuse BSDF
     bob = scene_object(scenes / "spot_and_bob" / "scene.xml", "bob").mesh
     assert bob.texture is not None and bob.texture.shape[2] == 3 and bob.roughness == 1.0
+
+
+@pytest.mark.parametrize("name", ["insert", "delete", "replace", "drag"])
+def test_scene_runs_end_to_end(name, tmp_path):
+    """The scenes/ folder's four edits, each a scene XML with its edit.json, through every stage."""
+    import trimesh
+
+    mi.load_file(str(SCENES / name / "scene.xml"), spp=1, res=16)  # the scene itself stays loadable
+    before = {p: p.read_bytes() for p in ASSETS.iterdir()}
+    result = run_edit(load_spec(SCENES / name / "edit.json"), tmp_path, fast=True, progress=False)
+    stages = result.report["stages"]
+    assert list(stages) == ["render", "edit", "lift", "align", "extract", "geometry", "texture", "pictures"]
+    assert stages["geometry"]["watertight"] and stages["geometry"]["self_intersecting_pairs"] == 0
+    assert stages["geometry"]["dihedral_seam_max"] < stages["geometry"]["boolean_dihedral_seam_max"]
+    glb = trimesh.load(tmp_path / "fused.glb", force="scene")
+    assert {"preserved", "new"} <= set(glb.geometry)
+    edited, reference = read_image(tmp_path / "edited.png"), read_image(tmp_path / "reference.png")
+    assert edited.shape == reference.shape and np.abs(edited - reference).mean() > 1e-3
+    for png in ("after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png"):
+        assert read_image(tmp_path / png).std() > 0.01
+    assert {p: p.read_bytes() for p in ASSETS.iterdir()} == before  # inputs untouched

@@ -52,6 +52,8 @@ around the seam, and texture look-ups):
   colours take over from M_o's texture; the material boundary above lies on M_o, where the
   texture is M_o's by construction), shaded and as ``foot_albedo_*``, the base colour alone
   (lighting and the part's own shadow left out).
+* ``albedo_speckle``: share of the new material's pixels that are isolated dots of another
+  colour in the albedo pass (:func:`~cm_mitsuba.texture_seam.speckle_share`).
 * ``on_original_de_median`` / ``_p95``: where new surface still lies on M_o, CIEDE2000
   between the new material's base colour and M_o's texture at the same points.
 * ``detail_kept``: share of M_e's lightness detail the inserted part's colours keep.
@@ -241,9 +243,15 @@ def image_quality(files: CaseFiles, scorers: dict | None = None, prompt: str = "
     return out
 
 
+#: Close-ups of a ``--fast`` suite run (a smoke run): at 32 samples per pixel Monte Carlo noise
+#: alone puts ~3.5 between neighbouring pixels, so its seam figures are not comparable with a full run's.
+FAST_CLOSEUPS = {"views": 2, "size": 128, "spp": 32}
+
+
 def case_metrics(folder, original: TexturedMesh, views: int = 3, size: int = 256, spp: int = 256,
                  seed: int = 0, scorers: dict | None = None) -> tuple[dict, list[dict]]:
-    """Every figure of one finished run, from its files, and the close-up renders made for them."""
+    """Every figure of one finished run, from its files, and the close-up renders made for them
+    (``views`` close-ups of ``size``² pixels at ``spp`` samples per pixel)."""
     files = CaseFiles(folder)
     out = {"geometry": geometry_metrics(files, original, seed=seed)}
     fused = load_mesh(files.fused)

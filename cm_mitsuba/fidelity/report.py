@@ -43,6 +43,7 @@ HEADLINE = (
     ("texture.ring_gap_original", "same rings on M_o", "info"),
     ("texture.ring_gap_added", "ring L* gap the edit added", "abs"),
     ("texture.seam_albedo_de_p95", "seam dE00 p95 (albedo)", "high"),
+    ("texture.albedo_speckle", "speckled share of the new material (albedo)", "high"),
     ("texture.seam_albedo_ring_gap_added", "ring L* gap added (albedo)", "abs"),
     ("texture.foot_albedo_de_p95", "dE00 p95 where the part leaves M_o (albedo)", "high"),
     ("texture.foot_albedo_ring_gap_added", "ring L* gap there (albedo), added", "abs"),
