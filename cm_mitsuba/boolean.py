@@ -32,7 +32,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .errors import BadInput
-from .mesh import isin, position_ids, unique_rows, verbatim_faces, vertex_normals
+from .mesh import isin, position_ids, signed_volume, unique_rows, verbatim_faces, vertex_normals
 
 __all__ = [
     "ORIGINAL", "REGION", "CUT", "CREATED", "OPERATIONS",
@@ -284,12 +284,6 @@ def _edge_report(f: np.ndarray) -> tuple[int, int, int]:
 
 def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
-
-
-def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Enclosed volume by the divergence theorem; negative for inward-facing winding."""
-    t = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
-    return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
 
 
 def mesh_defects(vertices: np.ndarray, faces: np.ndarray,

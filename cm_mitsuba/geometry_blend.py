@@ -22,6 +22,7 @@ import igl
 import numpy as np
 import drjit as dr
 import mitsuba as mi
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .boolean import (ORIGINAL, BooleanResult, MeshDefectError, boolean_merge, new_defects, refine_mesh,
@@ -134,7 +135,10 @@ def view_targets(t: dict[str, np.ndarray], e: dict[str, np.ndarray], view: View)
     cov_t, cov_e = t["coverage"][..., 0] > 0.999, e["coverage"][..., 0] > 0.999
     tag = t["mask"][..., 0]
     # mask^opt: pixels fully on M_t^opt faces (tag 3) where the reference is seen too
-    mask_opt = _erode(cov_t & cov_e & (tag > 2.999))
+    # one pixel in (4-neighbourhood; the image's border is not an edge): Γ's boundary stays on
+    # pixels both meshes cover
+    mask_opt = ndimage.binary_erosion(cov_t & cov_e & (tag > 2.999), ndimage.generate_binary_structure(2, 1),
+                                      border_value=1)
     n_t, n_e = t["normal"], e["normal"]
     if mask_opt.any() and not mask_opt.all():
         n_p = poisson_blend(n_t, n_e, mask_opt, normalize=True)
@@ -142,16 +146,6 @@ def view_targets(t: dict[str, np.ndarray], e: dict[str, np.ndarray], view: View)
         n_p = n_t.copy()
     weight = cov_t & (tag > 0.999)
     return ViewTargets(view, n_t, n_e, n_p.astype(np.float32), mask_opt, weight, t["depth"][..., 0])
-
-
-def _erode(mask: np.ndarray) -> np.ndarray:
-    """One-pixel erosion (4-neighbourhood); keeps Γ's boundary on pixels both meshes cover."""
-    m = mask.copy()
-    m[1:] &= mask[:-1]
-    m[:-1] &= mask[1:]
-    m[:, 1:] &= mask[:, :-1]
-    m[:, :-1] &= mask[:, 1:]
-    return m
 
 
 # ------------------------------------------------------------------ the SDF

@@ -141,6 +141,12 @@ class Surface:
         return f"Surface(vertices={len(self.vertices)}, faces={len(self.faces)})"
 
 
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume by the divergence theorem; negative for inward-facing winding."""
+    t = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
+
+
 def within(points: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
     """(N,) bool: the points closer than ``radius`` to some centre. The KD-tree search stops at
     ``radius``, so points far from every centre cost little (most of a large mesh, seen

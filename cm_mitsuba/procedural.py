@@ -28,7 +28,7 @@ from skimage import measure
 
 from .errors import BadInput
 from . import objects
-from .mesh import checked_arrays, vertex_normals
+from .mesh import checked_arrays, signed_volume, vertex_normals
 
 Mesh = tuple[np.ndarray, np.ndarray]
 
@@ -40,12 +40,6 @@ class ProceduralError(BadInput):
 # ----------------------------------------------------------------------------------------
 # Mesh checks and helpers
 # ----------------------------------------------------------------------------------------
-
-def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed volume of a closed triangle mesh (positive when oriented outward)."""
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
 
 def check_closed_mesh(vertices, faces, name: str = "mesh") -> Mesh:
     """Validated float64/int64 copies of a closed, edge-manifold, consistently oriented mesh.

@@ -5,16 +5,10 @@ from typing import Callable
 
 import drjit as dr
 import mitsuba as mi
+from mitsuba.ad.integrators.common import mis_weight  # the power heuristic, detached
 
 #: ``field(p) -> (base_color, roughness, metallic)`` evaluated at world-space hit points.
 Field = Callable[[mi.Point3f], tuple]
-
-
-def mis_weight(pdf_a: mi.Float, pdf_b: mi.Float) -> mi.Float:
-    """Power-heuristic weight of strategy ``a``; the pdfs are detached (they only weight)."""
-    a2 = dr.square(dr.detach(pdf_a))
-    w = a2 / (a2 + dr.square(dr.detach(pdf_b)))
-    return dr.select(dr.isfinite(w), w, 0.0)
 
 
 class _FieldChannel(mi.Texture):
