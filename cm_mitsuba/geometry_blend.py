@@ -425,8 +425,9 @@ def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: S
     points, r0, r1 = seam                   # after the smoothing, so it cannot leak toward the seam
     near_seam = np.clip((r1 - cKDTree(points).query(v[idx])[0]) / (r1 - r0), 0.0, 1.0)
     w[idx] = np.maximum(w[idx], near_seam * near_seam * (3.0 - 2.0 * near_seam))
-    on_boolean = boolean.along(v[idx], vertex_normals(v, faces)[idx])
-    v[idx] = (1.0 - w[idx, None]) * on_boolean + w[idx, None] * v[idx]
+    moving = idx[w[idx] < 1.0]              # weight 1 keeps the level set's position: no query needed
+    on_boolean = boolean.along(v[moving], vertex_normals(v, faces)[moving])
+    v[moving] = (1.0 - w[moving, None]) * on_boolean + w[moving, None] * v[moving]
     return v
 
 
