@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import cm_mitsuba  # noqa: E402,F401  (selects libLLVM before Dr.Jit starts)
-from cm_mitsuba.batch import BatchConfig, run_batch  # noqa: E402
+from cm_mitsuba.pipeline.batch import BatchConfig, run_batch  # noqa: E402
 from cm_mitsuba.fidelity.cases import suite_cases, write_specs  # noqa: E402
 
 SHARED = Path(os.environ.get("CM_MITSUBA_SHARED_MESHES", ROOT.parent / "shared" / "meshes"))
@@ -70,7 +70,7 @@ def remeasure(folder: Path, scorers: tuple[str, ...]) -> dict:
     from cm_mitsuba.fidelity.metrics import FAST_CLOSEUPS, case_metrics
     from cm_mitsuba.fidelity.report import contact_row, load_records, write_summary
     from cm_mitsuba.fidelity.scorers import load_scorers
-    from cm_mitsuba.io import load_object, write_json
+    from cm_mitsuba.io.files import load_object, write_json
 
     start = time.perf_counter()
     loaded, skipped = load_scorers(list(scorers))

@@ -36,9 +36,9 @@ MESHES = {"fish": ("od_fish", "fish.obj", 0), "bob": ("bob", "bob_tri.obj", 0),
 def make_case(name: str, folder: Path) -> dict:
     import trimesh
 
-    from cm_mitsuba import procedural
-    from cm_mitsuba.backends.procedural import welded
-    from cm_mitsuba.io import load_mesh, write_mesh
+    from cm_mitsuba.edit import shapes as procedural
+    from cm_mitsuba.edit.backends.procedural import welded
+    from cm_mitsuba.io.files import load_mesh, write_mesh
 
     sub, file, levels = MESHES[name]
     v, f = welded(load_mesh(SHARED / sub / file))

@@ -16,9 +16,9 @@ import time
 import cm_mitsuba  # noqa: F401  (selects libLLVM before Dr.Jit starts)
 import numpy as np
 
-from cm_mitsuba import procedural
-from cm_mitsuba.geometry_blend import BlendConfig, band_edge_length, fuse_geometry
-from cm_mitsuba.geometry_outputs import geometry_report
+from cm_mitsuba.edit import shapes as procedural
+from cm_mitsuba.geometry.blend import BlendConfig, band_edge_length, fuse_geometry
+from cm_mitsuba.geometry.outputs import geometry_report
 
 KEYS = ("dihedral_band_p95", "dihedral_band_max", "dihedral_seam_p95", "dihedral_seam_max",
         "chamfer_band_to_reference", "step_max_rel", "step_p95_rel", "frozen_identical_to_boolean_fraction",

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from cm_mitsuba import poisson        # selects libLLVM and starts Dr.Jit's LLVM backend
+from cm_mitsuba.geometry import poisson# selects libLLVM and starts Dr.Jit's LLVM backend
 
 try:
     import cv2

@@ -15,8 +15,8 @@ import sys
 import time
 
 import cm_mitsuba  # noqa: F401  (before drjit / mitsuba)
-from cm_mitsuba.texture import HarmonizationConfig, harmonize_texture
-from cm_mitsuba.texture_metrics import preserved_unchanged, striped_fusion_case, texture_report
+from cm_mitsuba.texture.harmonize import HarmonizationConfig, harmonize_texture
+from cm_mitsuba.texture.metrics import preserved_unchanged, striped_fusion_case, texture_report
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -4,9 +4,9 @@
         --variant base '{"theta_image": 0}' --variant img20 '{"theta_image": 20}' [--cases spot-2 bob-2] [--spp 32]
 
 Each case's own files (``geometry/fused.ply``, ``aligned.ply``, the spec's mesh) go through
-:func:`cm_mitsuba.texture_fuse.fuse_texture` with :class:`HarmonizationConfig` overrides per
+:func:`cm_mitsuba.texture.fuse.fuse_texture` with :class:`HarmonizationConfig` overrides per
 variant; the GLB it writes is read back by glTF's rules and rendered from the suite's close-ups
-(:func:`cm_mitsuba.texture_seam.seam_figures`). The geometry is the same for every variant, so
+(:func:`cm_mitsuba.texture.seam.seam_figures`). The geometry is the same for every variant, so
 the figures differ by the texture stage alone. Prints a line per case and variant, a table of
 medians, then one JSON object as the last line: per variant the median and worst of each figure
 and, per case, the figures themselves.
@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 import cm_mitsuba  # noqa: F401  (before drjit / mitsuba)
-from cm_mitsuba.io import load_glb_parts, load_mesh, load_object
-from cm_mitsuba.texture import HarmonizationConfig
-from cm_mitsuba.texture_fuse import fuse_texture
-from cm_mitsuba.texture_seam import closeup_views, render_closeups, seam_figures
+from cm_mitsuba.io.files import load_glb_parts, load_mesh, load_object
+from cm_mitsuba.texture.harmonize import HarmonizationConfig
+from cm_mitsuba.texture.fuse import fuse_texture
+from cm_mitsuba.texture.seam import closeup_views, render_closeups, seam_figures
 
 #: (key, what it is, magnitude matters rather than sign, lower is better)
 FIGURES = (("foot_albedo_de_p95", "foot dE00 p95, albedo", False, True),

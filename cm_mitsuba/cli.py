@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("original", help="M_o mesh file")
     p.add_argument("region", help="M_r mesh file (closed)")
     p.add_argument("reference", help="M_e mesh file, aligned with M_o")
-    p.add_argument("--operation", choices=("union", "difference"), default="union")
+    p.add_argument("--operation", choices=("insert", "delete", "union", "difference"), default="insert",
+                   help="insert (union) or delete (difference)")
     p.add_argument("--iterations", type=int, default=1000)
     p.add_argument("--out", type=Path, default=Path("out/fuse"), help="output folder")
     _common(p)
@@ -116,7 +117,11 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_INTERRUPTED
         if getattr(args, "debug", False):
             raise
-        bad_input = isinstance(exc, (ValueError, TypeError, FileNotFoundError))
+        from .errors import BadInput, Failure
+
+        # the package's own errors say which they are; a library's bad-argument errors are bad input
+        bad_input = isinstance(exc, BadInput) or (
+            not isinstance(exc, Failure) and isinstance(exc, (ValueError, TypeError, FileNotFoundError)))
         print(f"cm-mitsuba: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT if bad_input else EXIT_FAILED
     if args.json:

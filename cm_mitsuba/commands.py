@@ -7,9 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import cameras, objects
-from .io import InputError, load_glb_parts, load_mesh, load_object, write_image, write_json
-from .render import mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr, to_srgb
+from .render import cameras
+from .mesh import objects
+from .io.files import InputError, load_glb_parts, load_mesh, load_object, write_image, write_json
+from .io.color import to_srgb
+from .render.passes import mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr
 
 
 def render_views(parts: list[objects.TexturedMesh], out: Path, views: list[cameras.View], spp: int,
@@ -53,7 +55,7 @@ def render(args: argparse.Namespace) -> dict:
 
 def render_scene_file(args: argparse.Namespace) -> dict:
     """``cm-mitsuba render SCENE.xml``: the scene's first sensor to ``OUT/<scene name>.png``."""
-    from .scene import load_scene, render_scene
+    from .render.scene import load_scene, render_scene
 
     params = {}
     for item in args.param:
@@ -78,7 +80,7 @@ def render_scene_file(args: argparse.Namespace) -> dict:
 
 def metrics(args: argparse.Namespace) -> dict:
     """Geometry seam metrics; for a fused GLB (parts 'preserved' and 'new') the texture seam metrics too."""
-    from .metrics import seam_metrics
+    from .geometry.metrics import seam_metrics
 
     result, reference = load_mesh(args.result), load_mesh(args.reference)
     band = np.ones(len(result.vertices), bool)
@@ -101,20 +103,20 @@ def metrics(args: argparse.Namespace) -> dict:
 
 def glb_texture_metrics(path, original: objects.TexturedMesh | None = None, seed: int = 0) -> dict:
     """Texture seam metrics of a fused GLB (parts 'preserved' and 'new'): first as seen, in renders
-    of the GLB by glTF's rules next to the original (:mod:`cm_mitsuba.texture_seam`; needs the
+    of the GLB by glTF's rules next to the original (:mod:`cm_mitsuba.texture.seam`; needs the
     original), then on surface samples (CIEDE2000 across the seam, colour-distribution distance),
     and whether the preserved texels are bit-identical to the original's."""
-    from .export import load_glb_back
-    from .mesh import sample_surface
-    from .texture_metrics import distribution_distance, seam_delta_e
-    from .texture_regions import transfer_colors
+    from .texture.bake import load_glb_back
+    from .mesh.core import sample_surface
+    from .texture.metrics import distribution_distance, seam_delta_e
+    from .texture.regions import transfer_colors
 
     parts = load_glb_back(path)
     if not {"preserved", "new"} <= set(parts):
         return {}
     out = {}
     if original is not None:
-        from .texture_seam import closeup_views, render_closeups, seam_figures
+        from .texture.seam import closeup_views, render_closeups, seam_figures
 
         # the seam: where the two parts meet (positions they share)
         shared = np.isin(parts["new"].vertices.view(np.dtype((np.void, 24))),
@@ -141,7 +143,7 @@ def glb_texture_metrics(path, original: objects.TexturedMesh | None = None, seed
 
 
 def edit(args: argparse.Namespace) -> dict:
-    from .pipeline import run_edit
+    from .pipeline.run import run_edit
     from .spec import load_spec
 
     spec = load_spec(args.spec)
@@ -165,12 +167,13 @@ FUSE_OUTPUTS = ("fused.ply", "fused.obj", "fused.glb", "boolean.ply", "band.npy"
 
 def fuse(args: argparse.Namespace) -> dict:
     """Boolean + Poisson geometry blending of three mesh files; see ``cm-mitsuba fuse --help``."""
-    from .align import check_overlap
-    from .boolean import clean_mesh, orient_outward
+    from .edit.align import check_overlap
+    from .geometry.boolean import orient_outward
+    from .mesh.checks import clean_mesh
     from .errors import InvalidResult
-    from .geometry_blend import BlendConfig, fuse_geometry
-    from .geometry_outputs import rejection_message, save_geometry_outputs
-    from .io import check_output_folder, mesh_inputs, protected
+    from .geometry.blend import BlendConfig, fuse_geometry
+    from .geometry.outputs import rejection_message, save_geometry_outputs
+    from .io.files import check_output_folder, mesh_inputs, protected
 
     if args.iterations < 0:
         raise InputError("--iterations must be >= 0")
@@ -202,8 +205,8 @@ def fuse(args: argparse.Namespace) -> dict:
 
 
 def batch(args: argparse.Namespace) -> dict:
-    """Run many edit specs (``cm-mitsuba batch``); see :mod:`cm_mitsuba.batch`."""
-    from .batch import BatchConfig, run_batch
+    """Run many edit specs (``cm-mitsuba batch``); see :mod:`cm_mitsuba.pipeline.batch`."""
+    from .pipeline.batch import BatchConfig, run_batch
 
     specs = []
     for p in args.specs:
@@ -223,7 +226,7 @@ def batch(args: argparse.Namespace) -> dict:
 
 def demo(args: argparse.Namespace) -> dict:
     """The default edit on the built-in textured cube: insert a part with the procedural backends."""
-    from .pipeline import run_edit
+    from .pipeline.run import run_edit
     from .spec import Camera, EditSpec
 
     size = 256 if args.fast else 512

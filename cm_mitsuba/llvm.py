@@ -19,6 +19,8 @@ import re
 import sys
 from pathlib import Path
 
+from .errors import Failure
+
 MIN_VERSION = 16
 ENV = "DRJIT_LIBLLVM_PATH"
 
@@ -28,7 +30,7 @@ FIX = (
 )
 
 
-class LLVMNotFoundError(RuntimeError):
+class LLVMNotFoundError(Failure):
     """No usable libLLVM (>= 16) was found for Dr.Jit's LLVM backend."""
 
 

@@ -10,11 +10,70 @@ import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
+from enum import Enum
 from pathlib import Path
 
 from .errors import BadInput
 
-OPERATIONS = ("insert", "delete", "replace", "drag")
+
+
+class Operation(str, Enum):
+    """What an edit does, in one vocabulary from the spec to the Boolean.
+
+    ============ ========================== ====================== =================
+    member       the user asks              regions extracted      the Boolean
+    ============ ========================== ====================== =================
+    ``INSERT``   a new part                 the inserted piece     union
+    ``DELETE``   a part removed             the removed piece      difference
+    ``REPLACE``  a part swapped for another the cut, the new part  cut, then union
+    ``DRAG``     a part moved (arrows)      the cut, the new part  cut, then union
+    ============ ========================== ====================== =================
+
+    The Boolean's own words are accepted as aliases (``"union"`` is ``INSERT``,
+    ``"difference"`` is ``DELETE``), so ``cm-mitsuba fuse --operation union`` reads as before.
+    Members are strings: they compare equal to, print and serialise as their value.
+    """
+
+    INSERT = "insert"
+    DELETE = "delete"
+    REPLACE = "replace"
+    DRAG = "drag"
+
+    @classmethod
+    def of(cls, value: "str | Operation", allowed: "tuple[Operation, ...] | None" = None,
+           error: type[Exception] | None = None) -> "Operation":
+        """``value`` as an Operation (an alias or a member); anything else, or a member outside
+        ``allowed``, raises ``error`` (default :class:`SpecError`) naming the allowed words."""
+        allowed = tuple(cls) if allowed is None else allowed
+        op = _OPERATION_ALIASES.get(value, value) if isinstance(value, str) else value
+        try:
+            op = cls(op)
+        except ValueError:
+            op = None
+        if op not in allowed:
+            raise (error or SpecError)(f"operation {value!r} is not one of {', '.join(a.value for a in allowed)}")
+        return op
+
+    @property
+    def extractions(self) -> "tuple[Operation, ...]":
+        """The regions cut out of M_e for this edit, in order: the piece removed, then the piece added."""
+        return {Operation.INSERT: (Operation.INSERT,), Operation.DELETE: (Operation.DELETE,)}.get(
+            self, (Operation.DELETE, Operation.INSERT))
+
+    @property
+    def two_parts(self) -> bool:
+        """The Boolean takes ``(cut, new)`` instead of one region (replace, drag)."""
+        return self in (Operation.REPLACE, Operation.DRAG)
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
+
+
+_OPERATION_ALIASES = {"union": "insert", "difference": "delete"}
+OPERATIONS = tuple(op.value for op in Operation)
 
 
 class SpecError(BadInput):
@@ -25,7 +84,7 @@ class SpecError(BadInput):
 class Camera:
     """The reference camera: a pinhole looking from ``origin`` at ``target``.
 
-    With no ``origin`` the pipeline frames one (:func:`cm_mitsuba.pipeline.resolve_camera`):
+    With no ``origin`` the pipeline frames one (:func:`cm_mitsuba.pipeline.run.resolve_camera`):
     the whole object, seen from the side where the edit sits.
     """
 
@@ -73,14 +132,14 @@ class EditSpec:
     ``scene`` names a Mitsuba scene XML; its first sensor replaces ``camera``. With
     ``object``, the id of one of its shapes, that shape (its mesh and BSDF) is what is edited,
     the reference is the scene's own render and the edited scene is written back
-    (:mod:`cm_mitsuba.scene`); without, the scene only lends the edit its sensor.
+    (:mod:`cm_mitsuba.render.scene`); without, the scene only lends the edit its sensor.
     """
 
     mesh: str = ""
     scene: str = ""
     object: str = ""
     scene_params: dict = field(default_factory=dict)   # the scene's <default> values, e.g. {"res": 128}
-    operation: str = "insert"
+    operation: Operation = Operation.INSERT
     prompt: str = ""
     arrows: list[Arrow] = field(default_factory=list)
     camera: Camera = field(default_factory=Camera)
@@ -97,8 +156,9 @@ class EditSpec:
         if not self.mesh and not self.object:
             raise SpecError('the edit spec needs "mesh" (a mesh file or "builtin:cube") or a "scene" and the '
                             '"object" in it to edit')
-        if self.operation not in OPERATIONS:
+        if isinstance(self.operation, str) and self.operation in _OPERATION_ALIASES:   # the Boolean's words are for the Boolean, not the spec
             raise SpecError(f"operation {self.operation!r} is not one of {', '.join(OPERATIONS)}")
+        self.operation = Operation.of(self.operation)
         if self.operation == "drag" and not self.arrows:
             raise SpecError("a drag edit needs at least one arrow: \"arrows\": [{\"start\": [x, y], \"end\": [x, y]}]")
         if not isinstance(self.fusion, dict):
@@ -202,7 +262,7 @@ def spec_from_dict(data: dict, base: str | os.PathLike | None = None) -> EditSpe
     Every field is checked here, before anything runs: unknown fields are named with the
     allowed ones, types and ranges are checked (a camera width must be an integer >= 8, a
     seed an integer...). The fusion options are checked against the stages' configurations
-    by :func:`cm_mitsuba.pipeline.check_spec` (run_edit calls it first).
+    by :func:`cm_mitsuba.pipeline.run.check_spec` (run_edit calls it first).
     """
     if not isinstance(data, dict):
         raise SpecError(f"an edit spec must be a JSON object, got {_kind(data)}")

@@ -6,11 +6,13 @@ import os
 import drjit as dr
 import mitsuba as mi
 
+from .errors import Failure
+
 DEFAULT = "llvm_ad_rgb"
 SUPPORTED = ("llvm_ad_rgb", "cuda_ad_rgb")
 
 
-class VariantError(RuntimeError):
+class VariantError(Failure):
     """The requested Mitsuba variant cannot run here."""
 
 

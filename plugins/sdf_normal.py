@@ -7,10 +7,12 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from cm_mitsuba.sdfgrid import SDFGrid
+from cm_mitsuba.fields.sdfgrid import SDFGrid
+from cm_mitsuba.plugins.mesh_aov import split_aovs
 
 #: Film channels this integrator adds after R, G, B (and A if the film has alpha).
-AOV_NAMES = ("nx", "ny", "nz", "coverage", "depth")
+# named as the mesh pass names its normal, so that split_aovs groups the three channels
+AOV_NAMES = ("normal.X", "normal.Y", "normal.Z", "coverage", "depth")
 
 
 class SDFNormalIntegrator(mi.ad.integrators.common.ADIntegrator):
@@ -27,7 +29,7 @@ class SDFNormalIntegrator(mi.ad.integrators.common.ADIntegrator):
        - Node values, shape (Rz, Ry, Rx) (or Mitsuba's (Rz, Ry, Rx, 1)), world
          signed distances, negative inside; dict form only (wrap numpy arrays
          in ``mi.TensorXf``: Properties cannot hold them). See
-         :mod:`cm_mitsuba.sdfgrid` for the layout; :func:`integrator_dict`.
+         :mod:`cm_mitsuba.fields.sdfgrid` for the layout; :func:`integrator_dict`.
        - |exposed|, |differentiable|
      * - filename
        - |string|
@@ -58,9 +60,9 @@ class SDFNormalIntegrator(mi.ad.integrators.common.ADIntegrator):
     attached hit point. Silhouettes get no gradient (no reparameterisation).
 
     AOVs, in this order after the colour channels: world-space unit normal
-    ``nx, ny, nz``, ``coverage`` (1 on hits) and ``depth`` (ray distance);
+    ``normal.X, normal.Y, normal.Z``, ``coverage`` (1 on hits) and ``depth`` (ray distance);
     all are 0 where the ray misses. ``L`` is the normal remapped to colour,
-    ``0.5 n + 0.5``, on hits and 0 elsewhere. :func:`outputs` splits an image.
+    ``0.5 n + 0.5``, on hits and 0 elsewhere. :func:`sdf_channels` splits an image.
 
     .. tabs::
 
@@ -200,9 +202,9 @@ def integrator_dict(grid: SDFGrid, **options) -> dict:
 
 
 def outputs(image: mi.TensorXf) -> dict[str, mi.TensorXf]:
-    """Split a rendered (H, W, C) image into ``normal`` (H,W,3), ``coverage`` and ``depth`` (H,W,1)."""
-    c = image.shape[2]
-    return {"normal": image[:, :, c - 5:c - 2], "coverage": image[:, :, c - 2:c - 1], "depth": image[:, :, c - 1:c]}
+    """Split a rendered (H, W, C) image, numpy or ``mi.TensorXf`` (slices of a tensor stay on the AD
+    graph), into ``normal`` (H,W,3), ``coverage`` and ``depth`` (H,W,1): :func:`split_aovs`."""
+    return split_aovs(image, list(AOV_NAMES))
 
 
 def register() -> None:

@@ -7,8 +7,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from cm_mitsuba import objects, procedural
-from cm_mitsuba.io import write_image
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.edit import shapes as procedural
+from cm_mitsuba.io.files import write_image
 
 HERE = Path(__file__).resolve().parent / "assets"
 

@@ -11,8 +11,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from cm_mitsuba import objects, procedural
-from cm_mitsuba.align import Alignment, AlignmentError, align_similarity
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.edit import shapes as procedural
+from cm_mitsuba.edit.align import Alignment, AlignmentError, align_similarity
 
 
 def _box_insert():

@@ -1,4 +1,4 @@
-"""Image-edit and image-to-mesh backends (cm_mitsuba.backends).
+"""Image-edit and image-to-mesh backends (cm_mitsuba.edit.backends).
 
 The procedural backend runs for real on built-in objects; ``command`` runs small Python
 scripts written to tmp_path; ``meshy`` is tested against a local HTTP server on 127.0.0.1
@@ -19,13 +19,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from cm_mitsuba import objects, render
-from cm_mitsuba import procedural as P
-from cm_mitsuba.backends import (BackendError, CommandEditor, CommandLifter, FileEditor, FileLifter, MeshyLifter,
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.io.color import to_srgb
+from cm_mitsuba.mesh.core import closest_points
+from cm_mitsuba.render import passes as render
+from cm_mitsuba.edit import shapes as P
+from cm_mitsuba.edit.backends import (BackendError, CommandEditor, CommandLifter, FileEditor, FileLifter, MeshyLifter,
                                  ProceduralBackend, make_editor, make_lifter, reference_view)
-from cm_mitsuba.backends import procedural as BP
-from cm_mitsuba.cameras import camera_rays
-from cm_mitsuba.io import InputError, write_image
+from cm_mitsuba.edit.backends import procedural as BP
+from cm_mitsuba.render.cameras import camera_rays
+from cm_mitsuba.io.files import InputError, write_image
 from cm_mitsuba.spec import Arrow, Backend, Camera, EditSpec, SpecError
 
 CAMERA = Camera(origin=(2.2, 1.6, 2.6), width=48, height=48)
@@ -51,7 +54,7 @@ def project(point, camera: Camera) -> np.ndarray:
 
 
 def reference_render(mesh, camera: Camera = CAMERA) -> np.ndarray:
-    return render.to_srgb(render.render_pbr(render.mitsuba_mesh(mesh), reference_view(camera), spp=8)["rgb"])
+    return to_srgb(render.render_pbr(render.mitsuba_mesh(mesh), reference_view(camera), spp=8)["rgb"])
 
 
 def coloured_sphere() -> objects.TexturedMesh:
@@ -75,7 +78,7 @@ def window(image: np.ndarray, pixel, half: int = 2) -> np.ndarray:
 
 
 def surface_distance(mesh_vf, points) -> np.ndarray:
-    return BP.closest_points(*mesh_vf, points)[3]
+    return closest_points(points, *mesh_vf).distance
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +112,7 @@ def test_procedural_image_and_lift(cube_insert, name, operation):
     gt = lifter.ground_truth
     assert editor.ground_truth is gt  # editor and lifter share one build
     (edit,) = gt.edits
-    assert edit.operation == {"insert": "union", "delete": "difference"}[operation]
+    assert edit.operation == operation
     # The edit shows in the image (the inserted part's middle, the cut spot); the rest stays put.
     height = 0.5 * edit.part.height if operation == "insert" else 0.0
     spot = project(edit.seam_hint.point + height * edit.seam_hint.normal, CAMERA)
@@ -140,7 +143,8 @@ def test_procedural_colour_transfer_reads_the_texture():
     """Texture lookups agree with the texture at known UVs (a cube face centre is a tile centre)."""
     cube = objects.textured_rounded_cube()
     face_centres = np.array([[0.125, 0.125, 1.0], [1.0, -0.125, 0.375], [0.375, -1.0, -0.125]])  # square centres
-    _, face, bary, _ = BP.closest_points(cube.vertices, cube.faces, face_centres)
+    c = closest_points(face_centres, cube.vertices, cube.faces)
+    face, bary = c.face, c.bary
     uv = np.einsum("nk,nkj->nj", bary, cube.uv[cube.uv_faces[face]])
     h, w = cube.texture.shape[:2]
     texels = cube.texture[((1 - uv[:, 1]) * h).astype(int), (uv[:, 0] * w).astype(int)]
@@ -168,7 +172,7 @@ def test_procedural_delete_on_sphere():
     spec, ref, image, lifted, editor, lifter = run_procedural(ball, "delete")
     gt = lifter.ground_truth
     (edit,) = gt.edits
-    assert edit.operation == "difference"
+    assert edit.operation == "delete"
     assert image.shape == (48, 48, 3)
     # Material is removed around the camera-facing point (default spot), nowhere added.
     radii = np.linalg.norm(gt.reference.vertices, axis=1)
@@ -196,7 +200,7 @@ def test_procedural_drag_moves_the_bump(bumpy):
     end = start + np.array([14.0, 8.0])
     spec, ref, image, lifted, _, lifter = run_procedural(mesh, "drag", arrows=[Arrow(tuple(start), tuple(end))])
     gt = lifter.ground_truth
-    assert [e.operation for e in gt.edits] == ["difference", "union"]
+    assert [e.operation for e in gt.edits] == ["delete", "insert"]
     v = gt.reference.vertices
     radii = np.linalg.norm(v, axis=1)
     # Gone from where it was ...
@@ -213,7 +217,7 @@ def test_procedural_replace_on_cube():
     spec, ref, image, lifted, _, lifter = run_procedural(cube, "replace", {"direction": [0, 0, 1.0], "size": 0.15})
     gt = lifter.ground_truth
     cut, insert = gt.edits
-    assert (cut.operation, insert.operation, insert.part.kind) == ("difference", "union", "cone")
+    assert (cut.operation, insert.operation, insert.part.kind) == ("delete", "insert", "cone")
     v = gt.reference.vertices
     axis = np.hypot(v[:, 0], v[:, 1])
     assert v[axis < 0.1, 2].max() > 1.0 + 0.1 * P.bounding_diagonal(cube.vertices)  # the cone's tip
@@ -313,7 +317,7 @@ def script(tmp_path, name: str, body: str) -> str:
 EDIT_SCRIPT = """
     import sys
     import cm_mitsuba
-    from cm_mitsuba.io import read_image, write_image
+    from cm_mitsuba.io.files import read_image, write_image
     args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
     if args["--prompt"] != "make it red" or args["--size"] != "48x48":
         sys.exit(3)

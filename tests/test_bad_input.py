@@ -17,7 +17,7 @@ import pytest
 import trimesh
 
 from cm_mitsuba.cli import main
-from cm_mitsuba.io import write_mesh
+from cm_mitsuba.io.files import write_mesh
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

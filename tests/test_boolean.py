@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from cm_mitsuba.boolean import (CREATED, CUT, ORIGINAL, REGION, BooleanMergeError, MeshDefectError,
-                                boolean_merge, clean_mesh, mesh_defects, self_intersecting_face_pairs,
-                                signed_volume)
+from cm_mitsuba.geometry.boolean import CREATED, CUT, ORIGINAL, REGION, BooleanMergeError, boolean_merge
+from cm_mitsuba.mesh.checks import MeshDefectError, clean_mesh, mesh_defects, self_intersecting_face_pairs
+from cm_mitsuba.mesh.core import signed_volume
 
 CYL_RADIUS, CYL_SECTIONS = 0.3, 32
 
@@ -57,7 +57,7 @@ def test_union_sphere_cylinder(sphere, cylinder):
     assert r.vertices.dtype == np.float64 and r.faces.dtype == np.int64
     assert mesh_defects(r.vertices, r.faces) == []
     assert set(np.unique(r.face_source)) == {ORIGINAL, REGION}
-    assert "union" in repr(r) and "seam_vertices" in repr(r)
+    assert "insert" in repr(r) and "seam_vertices" in repr(r)
 
     # V_in: the two circles where the cylinder leaves the sphere (z = +-sqrt(1 - r^2)).
     p = r.seam_points
@@ -183,7 +183,7 @@ def test_self_intersection_check_finds_overlapping_shells_only():
     (_ball(0.2, [3, 0, 0]), "difference", "difference equals the input"),
     (_ball(0.2, [0, 0, 0]), "difference", "internal cavity"),
     (_ball(3.0, [0, 0, 0]), "difference", "difference is empty"),
-    (_ball(0.2, [0, 0, 1]), "intersect", "unknown operation 'intersect'"),
+    (_ball(0.2, [0, 0, 1]), "intersect", "operation 'intersect' is not one of insert, delete, replace, drag"),
 ])
 def test_ill_posed_boolean_is_refused(sphere, region, operation, message):
     with pytest.raises(BooleanMergeError, match=message):

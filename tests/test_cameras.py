@@ -5,7 +5,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from cm_mitsuba.cameras import bounding_sphere, rig
+from cm_mitsuba.render.cameras import bounding_sphere, rig
 
 
 def _coverage(view, center, radius):

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from cm_mitsuba.cli import main
-from cm_mitsuba.io import read_image
+from cm_mitsuba.io.files import read_image
 
 
 def test_render_builtin_writes_images(tmp_path, capsys):
@@ -45,8 +45,8 @@ def test_help(command):
 
 
 def test_fuse_command_on_mesh_files(tmp_path, capsys):
-    from cm_mitsuba import procedural
-    from cm_mitsuba.io import write_mesh
+    from cm_mitsuba.edit import shapes as procedural
+    from cm_mitsuba.io.files import write_mesh
 
     edit = procedural.builtin_case("sphere_cylinder_insert")
     paths = [str(write_mesh(tmp_path / f"{name}.ply", *mesh))
@@ -65,8 +65,8 @@ def test_more_help(command):
 
 
 def _fuse_files(tmp_path):
-    from cm_mitsuba import procedural
-    from cm_mitsuba.io import write_mesh
+    from cm_mitsuba.edit import shapes as procedural
+    from cm_mitsuba.io.files import write_mesh
 
     edit = procedural.builtin_case("sphere_cylinder_insert")
     return [str(write_mesh(tmp_path / f"{name}.ply", *mesh))
@@ -119,8 +119,8 @@ def test_ctrl_c_in_edit_exits_130_with_report(tmp_path):
 
 def test_command_timeout_leaves_no_process(tmp_path):
     """A shell command's children die with it when it times out (its own process group)."""
-    from cm_mitsuba.backends.base import BackendError
-    from cm_mitsuba.backends.command import run_command
+    from cm_mitsuba.edit.backends.base import BackendError
+    from cm_mitsuba.edit.backends.command import run_command
 
     marker = f"sleep {987 + os.getpid() % 7}"
     with pytest.raises(BackendError, match="timed out after 1 s"):
@@ -134,7 +134,7 @@ def test_edit_prints_every_stage_note(tmp_path, capsys, monkeypatch):
     terminal, not only report.json."""
     import types
 
-    import cm_mitsuba.pipeline as pipeline
+    import cm_mitsuba.pipeline.run as pipeline
 
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps({"mesh": "builtin:cube", "operation": "insert"}))

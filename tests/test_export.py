@@ -9,12 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cm_mitsuba import objects, procedural
-from cm_mitsuba.boolean import boolean_merge, clean_mesh
-from cm_mitsuba.export import bake_new_region, export_glb, load_glb_back, render_glb
-from cm_mitsuba.io import load_mesh, read_image
-from cm_mitsuba.objects import TexturedMesh
-from cm_mitsuba.texture_regions import (GREY, TextureDataError, corner_uv, sample_texture, texture_regions,
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.edit import shapes as procedural
+from cm_mitsuba.geometry.boolean import boolean_merge
+from cm_mitsuba.mesh.checks import clean_mesh
+from cm_mitsuba.texture.bake import bake_new_region, export_glb, load_glb_back, render_glb
+from cm_mitsuba.io.files import load_mesh, read_image
+from cm_mitsuba.mesh.objects import TexturedMesh
+from cm_mitsuba.texture.regions import (GREY, TextureDataError, corner_uv, sample_texture, texture_regions,
                                         transfer_colors)
 
 

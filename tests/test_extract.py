@@ -1,6 +1,6 @@
 """Extraction of the edited-region mesh M_r from an aligned generated mesh.
 
-Ground truth comes from :mod:`cm_mitsuba.procedural`, compared by manifold3d volumes:
+Ground truth comes from :mod:`cm_mitsuba.edit.shapes`, compared by manifold3d volumes:
 
 * insertion: the parts outside M_o, ``M_r - M_o`` against ``primitive - M_o`` (M_e's
   smooth-union fillet is not in the primitive, so it counts against us);
@@ -15,10 +15,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from cm_mitsuba import objects, procedural
-from cm_mitsuba.align import align_similarity
-from cm_mitsuba.boolean import boolean_merge, mesh_defects
-from cm_mitsuba.extract import Extraction, ExtractionError, _arrays, extract_region
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.edit import shapes as procedural
+from cm_mitsuba.edit.align import align_similarity
+from cm_mitsuba.geometry.boolean import boolean_merge
+from cm_mitsuba.mesh.checks import mesh_defects
+from cm_mitsuba.edit.extract import Extraction, ExtractionError, _arrays, extract_region
 
 
 def _solid(v, f) -> manifold3d.Manifold:
@@ -104,8 +106,10 @@ def test_no_change_raises(operation):
 
 def test_bad_input_raises(cylinder_insert):
     (ev, ef), (ov, of) = cylinder_insert.reference, cylinder_insert.original
-    with pytest.raises(ExtractionError, match="operation must be one of"):
-        extract_region(ev, ef, ov, of, "union")
+    with pytest.raises(ExtractionError, match="is not one of insert, delete"):
+        extract_region(ev, ef, ov, of, "sideways")
+    with pytest.raises(ExtractionError, match="is not one of insert, delete"):
+        extract_region(ev, ef, ov, of, "replace")        # a replace extracts a delete, then an insert
     with pytest.raises(ExtractionError, match="watertight"):
         extract_region(ev, ef[1:], ov, of, "insert")
     bad = ov.copy()
@@ -121,8 +125,8 @@ def test_bad_input_raises(cylinder_insert):
 def _sheets_over(surface, merged, tau: float, near: np.ndarray, radius: float) -> np.ndarray:
     """How many times the merged surface is crossed along each of ``surface``'s vertex normals,
     from tau / 2 under the surface to 3 tau above it, at vertices within ``radius`` of ``near``."""
-    from cm_mitsuba.mesh import vertex_normals
-    from cm_mitsuba.render import ray_cast
+    from cm_mitsuba.mesh.core import vertex_normals
+    from cm_mitsuba.render.passes import ray_cast
 
     v, f = surface
     at = np.linalg.norm(v - near, axis=1) < radius
@@ -164,7 +168,7 @@ def test_insertion_leaves_no_flap_over_the_original(name):
 def test_cavities_that_the_union_would_close_are_filled():
     """Where M_r closes over a thin part of M_o and leaves the shell carved around it empty,
     M_o ∪ M_r would hold a sealed cavity; M_r takes it in. M_o's own cavities stay."""
-    from cm_mitsuba.extract import _new_voids
+    from cm_mitsuba.edit.extract import _new_voids
 
     cube = manifold3d.Manifold.cube((1.0, 1.0, 1.0), True)
     hood = manifold3d.Manifold.cube((0.6, 0.6, 0.6), True).translate((0.5, 0.5, 0.5))

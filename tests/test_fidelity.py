@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cm_mitsuba.batch import BatchConfig, ray_available, run_batch
+from cm_mitsuba.pipeline.batch import BatchConfig, ray_available, run_batch
 from cm_mitsuba.fidelity import metrics as FM
 from cm_mitsuba.fidelity.cases import QUICK, suite_cases
 from cm_mitsuba.fidelity.report import value
-from cm_mitsuba.io import load_glb_parts, load_mesh, load_object, write_json, write_mesh
+from cm_mitsuba.io.files import load_glb_parts, load_mesh, load_object, write_json, write_mesh
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -172,7 +172,7 @@ def crashing(tmp_path, monkeypatch):
         _real = builtins.__import__
         def _import(name, *args, **kwargs):
             module = _real(name, *args, **kwargs)
-            batch = sys.modules.get("cm_mitsuba.batch")
+            batch = sys.modules.get("cm_mitsuba.pipeline.batch")
             if batch is not None and hasattr(batch, "run_case") and not getattr(batch, "_crash_hooked", False):
                 batch._crash_hooked = True
                 honest = batch.run_case
@@ -244,7 +244,7 @@ def test_ring_gap_reads_the_seam_not_the_silhouette_or_the_texture():
     """A disc of new surface: its lower half meets the old surface (same depth: a seam), its upper
     half is a silhouette over a farther surface. The rings follow the seam only, and the gap the
     texture had there before the edit is taken off."""
-    from cm_mitsuba.texture_seam import seam_figures, seam_rings
+    from cm_mitsuba.texture.seam import seam_figures, seam_rings
 
     n = 96
     y, x = np.mgrid[:n, :n]
@@ -282,7 +282,7 @@ def test_ring_gap_reads_the_seam_not_the_silhouette_or_the_texture():
 def test_foot_figures_read_where_the_surface_leaves_the_original():
     """Where the result's surface is not M_o's (a part standing on it, nearer the camera), the foot
     figures measure across that line; a darker foot shows in albedo, a uniform result does not."""
-    from cm_mitsuba.texture_seam import departed, seam_figures
+    from cm_mitsuba.texture.seam import departed, seam_figures
 
     n = 96
     y, x = np.mgrid[:n, :n]
@@ -308,7 +308,7 @@ def test_speckle_share_sees_dots_not_edges():
     their share."""
     from scipy import ndimage
 
-    from cm_mitsuba.texture_seam import speckle_share
+    from cm_mitsuba.texture.seam import speckle_share
 
     n = 128
     y, x = np.mgrid[:n, :n]

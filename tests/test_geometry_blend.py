@@ -4,11 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cm_mitsuba import geometry_blend, procedural
-from cm_mitsuba.boolean import BooleanMergeError, MeshDefectError
-from cm_mitsuba.geometry_blend import BlendConfig, fuse_geometry
-from cm_mitsuba.geometry_outputs import geometry_report, save_geometry_outputs
-from cm_mitsuba.metrics import identical_vertex_mask
+from cm_mitsuba.geometry import blend as geometry_blend
+from cm_mitsuba.edit import shapes as procedural
+from cm_mitsuba.geometry.boolean import BooleanMergeError
+from cm_mitsuba.mesh.checks import MeshDefectError
+from cm_mitsuba.geometry.blend import BlendConfig, fuse_geometry
+from cm_mitsuba.geometry.outputs import geometry_report, save_geometry_outputs
+from cm_mitsuba.geometry.metrics import identical_vertex_mask
 
 # The acceptance runs use the default settings but fewer iterations than the benchmark's 1000,
 # to keep the suite within its time budget; the criteria hold from ~300 iterations on.
@@ -44,10 +46,10 @@ def _frozen_checks(edit, boolean, blend):
     assert identical_vertex_mask(fused[outside], boolean.vertices).all()
     # every vertex of M_o farther than eps0 from V_in is still there, bit for bit (but for those a
     # deletion removes: they lie inside the cut)
-    from cm_mitsuba.region import distance_to_seam
+    from cm_mitsuba.geometry.region import distance_to_seam
     far = distance_to_seam(edit.original[0], boolean.seam_points) >= blend.regions.eps0
-    if edit.operation == "difference":
-        from cm_mitsuba.procedural import mesh_signed_distance
+    if edit.operation == "delete":
+        from cm_mitsuba.edit.shapes import mesh_signed_distance
         far &= mesh_signed_distance(*edit.region, edit.original[0]) > 0
     assert far.sum() > 0.5 * len(far)
     assert identical_vertex_mask(edit.original[0][far], fused).all()
@@ -85,7 +87,7 @@ def test_mismatched_reference_leaves_no_step(mismatched):
     assert report["fused"]["step_max_rel"] <= 0.002
     # copying M_e^in verbatim instead (free vertices snapped onto M_e) leaves the ~1% step
     import igl
-    from cm_mitsuba.metrics import boundary_step
+    from cm_mitsuba.geometry.metrics import boundary_step
     naive = boolean.vertices.copy()
     free = blend.boolean_free
     _, _, closest = igl.point_mesh_squared_distance(naive[free], *edit.reference)
@@ -173,8 +175,8 @@ def test_inputs_are_not_modified():
                                                      ("od_fish", "fish.obj", (1.0, 0.0, 0.0)),
                                                      ("od_penguin", "penguin.obj", None)])
 def test_real_meshes(shared_meshes, folder, name, direction):
-    from cm_mitsuba.boolean import clean_mesh
-    from cm_mitsuba.io import load_mesh
+    from cm_mitsuba.mesh.checks import clean_mesh
+    from cm_mitsuba.io.files import load_mesh
 
     mesh = load_mesh(shared_meshes / folder / name)
     v, f = clean_mesh(mesh.vertices, mesh.faces)
@@ -188,7 +190,7 @@ def test_real_meshes(shared_meshes, folder, name, direction):
 
 
 def test_open_photoscan_is_refused_clearly(shared_meshes):
-    from cm_mitsuba.io import load_mesh
+    from cm_mitsuba.io.files import load_mesh
 
     mesh = load_mesh(shared_meshes / "od_demosthenes" / "demosthenes-low-res.obj")
     ball = procedural.objects.sphere(2, radius=0.05, center=mesh.vertices[0])
@@ -208,8 +210,8 @@ def _slab(thickness: float, z: float = 0.0, subdivisions: int = 3):
 def test_mesh_blend_field_keeps_parts_a_grid_rounds_off():
     """The warm start's field evaluated from the meshes is exact where a grid is not: a slab a
     voxel of a 64^3 grid holds two and a half of, its distance, gradient and projection to 1e-9."""
-    from cm_mitsuba.remesh import project_to_sdf
-    from cm_mitsuba.sdfgrid import SDFGrid
+    from cm_mitsuba.mesh.remesh import project_to_sdf
+    from cm_mitsuba.fields.sdfgrid import SDFGrid
 
     half = 0.0025
     v, f = _slab(2 * half)
@@ -232,7 +234,7 @@ def test_mesh_blend_field_fades_from_the_boolean_to_the_reference():
     """Near frozen vertices the field is the Boolean's distance, deep in the band the reference's,
     in between their blend; projection along its gradient (the blend of the two normals) reaches
     the zero set there too."""
-    from cm_mitsuba.remesh import project_to_sdf
+    from cm_mitsuba.mesh.remesh import project_to_sdf
 
     v_t, f_t = _slab(0.05)
     v_e, f_e = _slab(0.05, z=0.01)

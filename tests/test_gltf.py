@@ -7,10 +7,10 @@ import struct
 import numpy as np
 import pytest
 
-from cm_mitsuba import objects
-from cm_mitsuba.export import pbr_factors
-from cm_mitsuba.gltf import glb_problems, khronos_report
-from cm_mitsuba.io import write_mesh
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.texture.bake import pbr_factors
+from cm_mitsuba.io.glb import glb_problems, khronos_report
+from cm_mitsuba.io.files import write_mesh
 
 
 def _glb(tmp_path):

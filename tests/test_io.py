@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cm_mitsuba.io import InputError, read_image, write_image, write_json
+from cm_mitsuba.io.files import InputError, read_image, write_image, write_json
 
 
 @pytest.mark.parametrize("suffix, bits, tol", [(".png", 8, 1 / 255), (".png", 16, 1 / 65535), (".exr", 32, 1e-7)])
@@ -41,7 +41,7 @@ def test_read_errors_are_clear(tmp_path):
 
 
 def test_obj_with_a_missing_texture_is_refused_clearly(tmp_path):
-    from cm_mitsuba.io import load_mesh
+    from cm_mitsuba.io.files import load_mesh
 
     (tmp_path / "m.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd gone.png\n")
     (tmp_path / "m.obj").write_text("mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
@@ -51,7 +51,7 @@ def test_obj_with_a_missing_texture_is_refused_clearly(tmp_path):
 
 
 def test_mesh_round_trip_is_bit_exact(tmp_path):
-    from cm_mitsuba.io import load_mesh, write_mesh
+    from cm_mitsuba.io.files import load_mesh, write_mesh
 
     v = np.random.default_rng(3).random((30, 3))
     f = np.array([[0, 1, 2], [2, 3, 4], [4, 5, 0]])
@@ -67,11 +67,11 @@ def test_glb_parts_shade_like_the_whole_mesh(tmp_path):
 
     import trimesh
 
-    from cm_mitsuba.cameras import look_from
-    from cm_mitsuba.io import load_glb_parts
-    from cm_mitsuba.mesh import vertex_normals
-    from cm_mitsuba.objects import sphere
-    from cm_mitsuba.render import mitsuba_mesh, render_pbr
+    from cm_mitsuba.render.cameras import look_from
+    from cm_mitsuba.io.files import load_glb_parts
+    from cm_mitsuba.mesh.core import vertex_normals
+    from cm_mitsuba.mesh.objects import sphere
+    from cm_mitsuba.render.passes import mitsuba_mesh, render_pbr
 
     whole = sphere(3)
     normals = vertex_normals(whole.vertices, whole.faces)

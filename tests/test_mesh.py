@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from cm_mitsuba.mesh import Surface, isin, unique_rows, within
+from cm_mitsuba.mesh.core import Surface, isin, unique_rows, within
 
 
 @pytest.mark.parametrize("rows", [

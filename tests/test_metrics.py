@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from cm_mitsuba.boolean import ORIGINAL, boolean_merge
-from cm_mitsuba.mesh import vertex_normals
-from cm_mitsuba.metrics import (boundary_step, chamfer_distance, dihedral_angles, identical_vertex_mask,
-                                mesh_validity, seam_metrics)
-from cm_mitsuba.region import intersection_regions, submesh
+from cm_mitsuba.geometry.boolean import ORIGINAL, boolean_merge
+from cm_mitsuba.mesh.core import vertex_normals
+from cm_mitsuba.geometry.metrics import boundary_step, chamfer_distance, dihedral_angles, identical_vertex_mask, seam_metrics
+from cm_mitsuba.mesh.checks import mesh_validity
+from cm_mitsuba.geometry.region import intersection_regions, submesh
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +114,7 @@ def test_seam_metrics_on_a_boolean_result():
 def test_band_figures_score_a_verbatim_copy_of_the_original_zero_where_it_coincides():
     """Where the reference lies on M_o the band is judged against M_o's faces: a verbatim copy
     scores 0 however coarse M_o is (not M_o's own faceting), a tilted copy does not."""
-    from cm_mitsuba.metrics import band_figures
+    from cm_mitsuba.geometry.metrics import band_figures
 
     coarse = trimesh.creation.icosphere(subdivisions=1)         # 80 faces: strongly faceted
     v, f = np.asarray(coarse.vertices), np.asarray(coarse.faces)
@@ -131,7 +131,7 @@ def test_a_fillet_foot_near_the_original_is_not_where_the_reference_coincides_wi
     """A reference that leaves M_o at 10 deg lies within COINCIDENT of it along a strip by the
     crease; there the band should follow the reference, so following it scores 0 where the
     reference coincides with M_o (the flat half) and only ``near_original_mean`` sees the strip."""
-    from cm_mitsuba.metrics import band_figures
+    from cm_mitsuba.geometry.metrics import band_figures
 
     x, y = np.meshgrid(np.linspace(0, 1, 41), np.linspace(0, 1, 41), indexing="ij")
     flat = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)

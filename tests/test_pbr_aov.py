@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from cm_mitsuba.mesh import to_mitsuba, vertex_normals
+from cm_mitsuba.mesh.core import to_mitsuba, vertex_normals
 from cm_mitsuba.plugins.mesh_aov import split_aovs
 from xml_scenes import sensor_xml
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cm_mitsuba.align import AlignmentError
-from cm_mitsuba.backends import BackendError
+from cm_mitsuba.edit.align import AlignmentError
+from cm_mitsuba.edit.backends import BackendError
 from cm_mitsuba.cli import main
-from cm_mitsuba.io import InputError
-from cm_mitsuba.pipeline import run_edit
+from cm_mitsuba.io.files import InputError
+from cm_mitsuba.pipeline.run import run_edit
 from cm_mitsuba.spec import Backend, Camera, EditSpec, SpecError
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -65,7 +65,7 @@ def test_bad_spec_fields():
 
 
 def test_edited_image_of_the_wrong_size_keeps_earlier_outputs(tmp_path):
-    from cm_mitsuba.io import write_image
+    from cm_mitsuba.io.files import write_image
 
     wrong = write_image(tmp_path / "edited.png", np.zeros((40, 50, 3)))
     spec = _spec("builtin:cube", editor=Backend("files", {"image": str(wrong)}))

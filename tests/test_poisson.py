@@ -7,7 +7,7 @@ import scipy.sparse as sp
 import scipy.ndimage as ndi
 import scipy.sparse.linalg as spl
 
-from cm_mitsuba.poisson import PoissonError, poisson_blend
+from cm_mitsuba.geometry.poisson import PoissonError, poisson_blend
 
 
 def grid(h, w):

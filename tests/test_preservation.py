@@ -17,12 +17,13 @@ import numpy as np
 import pytest
 import trimesh
 
-import cm_mitsuba.boolean as boolean_module
-from cm_mitsuba.geometry_blend import BlendConfig
-from cm_mitsuba.boolean import (MeshDefectError, boolean_merge, clean_mesh, mesh_defects, new_defects,
-                                orient_outward, signed_volume)
-from cm_mitsuba.io import load_object
-from cm_mitsuba.mesh import verbatim_faces
+import cm_mitsuba.geometry.boolean as boolean_module
+from cm_mitsuba.geometry.blend import BlendConfig
+from cm_mitsuba.geometry.boolean import boolean_merge, new_defects, orient_outward
+from cm_mitsuba.mesh.checks import MeshDefectError, clean_mesh, mesh_defects
+from cm_mitsuba.mesh.core import signed_volume
+from cm_mitsuba.io.files import load_object
+from cm_mitsuba.mesh.core import verbatim_faces
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -230,7 +231,7 @@ class _InsideOutLifter:
         self.inner = inner
 
     def lift(self, image, spec, original):
-        from cm_mitsuba.objects import TexturedMesh
+        from cm_mitsuba.mesh.objects import TexturedMesh
 
         m = self.inner.lift(image, spec, original)
         return TexturedMesh(m.vertices, m.faces[:, ::-1].copy(), vertex_colors=m.vertex_colors)
@@ -239,8 +240,8 @@ class _InsideOutLifter:
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     """The demo's edit (built-in textured cube), fast settings, with an inside-out reference mesh."""
-    import cm_mitsuba.pipeline as pipeline
-    from cm_mitsuba.backends import make_lifter
+    import cm_mitsuba.pipeline.run as pipeline
+    from cm_mitsuba.edit.backends import make_lifter
     from cm_mitsuba.spec import Camera, EditSpec
 
     out = tmp_path_factory.mktemp("demo")
@@ -256,9 +257,9 @@ def demo_run(tmp_path_factory):
 
 
 def test_pipeline_preserves_every_far_face_in_ply_and_glb(demo_run):
-    from cm_mitsuba.export import load_glb_back
-    from cm_mitsuba.io import load_mesh
-    from cm_mitsuba.texture_regions import corner_uv
+    from cm_mitsuba.texture.bake import load_glb_back
+    from cm_mitsuba.io.files import load_mesh
+    from cm_mitsuba.texture.regions import corner_uv
 
     out, result = demo_run
     report = json.loads((out / "report.json").read_text())
@@ -302,9 +303,10 @@ def _raw_faces(mesh, v, f, selected):
 @pytest.mark.guard
 def test_invalid_blend_is_never_reported_as_success(tmp_path, capsys, monkeypatch):
     """A blend that breaks the mesh: the Boolean is written instead, exit 1, last line says so."""
-    from cm_mitsuba import geometry_blend, procedural
+    from cm_mitsuba.geometry import blend as geometry_blend
+    from cm_mitsuba.edit import shapes as procedural
     from cm_mitsuba.cli import main
-    from cm_mitsuba.io import load_mesh, write_mesh
+    from cm_mitsuba.io.files import load_mesh, write_mesh
 
     edit = procedural.builtin_case("sphere_cylinder_insert")
     paths = [write_mesh(tmp_path / f"{name}.ply", *mesh) for name, mesh in
@@ -332,7 +334,7 @@ def test_invalid_blend_is_never_reported_as_success(tmp_path, capsys, monkeypatc
 
 
 def _small_case():
-    from cm_mitsuba import procedural
+    from cm_mitsuba.edit import shapes as procedural
 
     edit = procedural.builtin_case("sphere_cylinder_insert")
     return edit.original, edit.region, edit.reference
@@ -341,7 +343,7 @@ def _small_case():
 @pytest.mark.guard
 def test_blend_worse_than_the_boolean_is_refused(monkeypatch):
     """The guard compares the seam with the plain Boolean's: worse on any figure → retried, then refused."""
-    from cm_mitsuba import geometry_blend
+    from cm_mitsuba.geometry import blend as geometry_blend
 
     honest = geometry_blend.seam_figures
     calls = []
@@ -367,7 +369,7 @@ def test_blend_worse_than_the_boolean_is_refused(monkeypatch):
 def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
     """A valid blend whose band had to be refrozen is not the end: the next settings are tried and
     the best valid seam is kept."""
-    from cm_mitsuba import geometry_blend
+    from cm_mitsuba.geometry import blend as geometry_blend
 
     honest = geometry_blend.blend_geometry
     runs = []
@@ -391,7 +393,7 @@ def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
 def test_an_optimisation_that_made_the_band_worse_keeps_the_warm_start(monkeypatch):
     """The warm start bound as it is competes with the optimised bands: when optimising moved the
     band off the reference, the warm start's band is what is written."""
-    from cm_mitsuba import geometry_blend
+    from cm_mitsuba.geometry import blend as geometry_blend
 
     honest = geometry_blend.blend_geometry
     warm = []

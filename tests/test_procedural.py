@@ -1,4 +1,4 @@
-"""Procedural edits with ground truth (cm_mitsuba.procedural) and built-in objects."""
+"""Procedural edits with ground truth (cm_mitsuba.edit.shapes) and built-in objects."""
 from __future__ import annotations
 
 import functools
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from cm_mitsuba import objects
-from cm_mitsuba import procedural as P
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.edit import shapes as P
 
 INSERT_CASES = ("sphere_cylinder_insert", "sphere_cone_insert", "sphere_handle_insert", "box_sphere_insert")
 
@@ -117,7 +117,7 @@ def test_surface_point():
 @pytest.mark.parametrize("name", INSERT_CASES)
 def test_insertion_case(name):
     e = case(name)
-    assert e.operation == "union" and e.mismatch["mode"] == "none"
+    assert e.operation == "insert" and e.mismatch["mode"] == "none"
     for what in ("original", "region", "reference"):
         assert_closed(getattr(e, what), f"{name}.{what}")
     # A generator-like re-tessellation: new vertex count, (almost) no vertex kept.
@@ -156,7 +156,7 @@ def test_insertion_is_deterministic_and_leaves_input():
 
 def test_bump_delete():
     e = case("bump_delete")
-    assert e.operation == "difference"
+    assert e.operation == "delete"
     for what in ("original", "region", "reference"):
         assert_closed(getattr(e, what), f"bump_delete.{what}")
     ball = objects.sphere(4)

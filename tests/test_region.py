@@ -6,8 +6,8 @@ import pytest
 import trimesh
 from scipy.spatial.distance import cdist
 
-from cm_mitsuba.boolean import boolean_merge
-from cm_mitsuba.region import (EPS0_FRACTION, EPS1_FRACTION, RegionError, distance_to_seam,
+from cm_mitsuba.geometry.boolean import boolean_merge
+from cm_mitsuba.geometry.region import (EPS0_FRACTION, EPS1_FRACTION, RegionError, distance_to_seam,
                                intersection_regions, submesh)
 
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from cm_mitsuba.remesh import (edge_lengths, mesh_defects, mesh_is_valid, project_to_sdf, remesh_band,
-                               unique_edges, valences)
+from cm_mitsuba.mesh.checks import surface_defects as mesh_defects
+from cm_mitsuba.mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges, valences
 
 
 def _sphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -68,7 +68,7 @@ def test_flips_raise_the_share_of_valence_six():
     p = rng.normal(size=(600, 3))
     hull = trimesh.convex.convex_hull(p / np.linalg.norm(p, axis=1, keepdims=True))
     v, f = np.asarray(hull.vertices), np.asarray(hull.faces)
-    assert mesh_is_valid(v, f)
+    assert not mesh_defects(v, f)
     mask = v[:, 2] > -0.5
     share = lambda ff, m: (valences(ff, len(m))[m] == 6).mean()              # noqa: E731
     before = share(f, mask)
@@ -78,7 +78,7 @@ def test_flips_raise_the_share_of_valence_six():
     assert mesh_defects(r.vertices, r.faces) == []
     _assert_outside_untouched(v, f, mask, r)
     # The flip phase on its own (no split, collapse or relaxation) already does most of it.
-    from cm_mitsuba.remesh import _Band
+    from cm_mitsuba.mesh.remesh import _Band
     band = _Band(v, f, np.ones(len(v), bool), np.zeros((0, 3), np.int64), np.zeros(len(v), bool),
                  float(np.median(edge_lengths(v, f))), None)
     all_free = np.ones(len(v), bool)

@@ -11,10 +11,10 @@ import pytest
 import cm_mitsuba  # noqa: F401  (selects libLLVM before Dr.Jit starts)
 import mitsuba as mi
 
-from cm_mitsuba.color import to_linear
-from cm_mitsuba.io import read_image
-from cm_mitsuba.pipeline import run_edit
-from cm_mitsuba.scene import load_scene, object_mask, scene_object, shape_elements
+from cm_mitsuba.io.color import to_linear
+from cm_mitsuba.io.files import read_image
+from cm_mitsuba.pipeline.run import run_edit
+from cm_mitsuba.render.scene import load_scene, object_mask, scene_object, shape_elements
 from cm_mitsuba.spec import SpecError, load_spec, spec_from_dict
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"

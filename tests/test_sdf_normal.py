@@ -1,4 +1,4 @@
-"""SDFGrid (cm_mitsuba.sdfgrid) and the cm_sdf_normal sphere-tracing integrator."""
+"""SDFGrid (cm_mitsuba.fields.sdfgrid) and the cm_sdf_normal sphere-tracing integrator."""
 from __future__ import annotations
 
 import textwrap
@@ -9,7 +9,7 @@ import drjit as dr
 import mitsuba as mi
 from scipy.ndimage import binary_erosion
 
-from cm_mitsuba.sdfgrid import SDFGrid, eikonal_loss
+from cm_mitsuba.fields.sdfgrid import SDFGrid, eikonal_loss
 from cm_mitsuba.plugins.sdf_normal import SDFNormalIntegrator, integrator_dict, outputs
 from xml_scenes import sensor_xml
 

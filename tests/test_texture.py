@@ -1,7 +1,7 @@
 """Poisson Texture Harmonization: losses, the full objective, its ablations, PBR, bad input.
 
 The built-in case (sphere body + striped cylinder, see
-:func:`cm_mitsuba.texture_metrics.striped_fusion_case`) runs 300 steps here; the
+:func:`cm_mitsuba.texture.metrics.striped_fusion_case`) runs 300 steps here; the
 thresholds leave a margin over the values measured at that length.
 """
 from __future__ import annotations
@@ -13,9 +13,9 @@ import colour
 import drjit as dr
 import mitsuba as mi
 
-from cm_mitsuba.texture import (HarmonizationConfig, TextureInputError, boundary_weights, harmonize_texture,
+from cm_mitsuba.texture.harmonize import (HarmonizationConfig, TextureInputError, boundary_weights, harmonize_texture,
                                 srgb_to_lab)
-from cm_mitsuba.texture_metrics import (detail_kept, distribution_distance, preserved_unchanged,
+from cm_mitsuba.texture.metrics import (detail_kept, distribution_distance, preserved_unchanged,
                                         striped_fusion_case, texture_report)
 
 STEPS = 300

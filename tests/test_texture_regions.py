@@ -4,12 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cm_mitsuba import objects, procedural
-from cm_mitsuba.boolean import ORIGINAL, REGION, boolean_merge
-from cm_mitsuba.cameras import View
-from cm_mitsuba.io import load_mesh
-from cm_mitsuba.objects import TexturedMesh
-from cm_mitsuba.texture_regions import (GREY, TextureDataError, corner_uv, project_reference_image,
+from cm_mitsuba.mesh import objects
+from cm_mitsuba.edit import shapes as procedural
+from cm_mitsuba.geometry.boolean import ORIGINAL, REGION, boolean_merge
+from cm_mitsuba.render.cameras import View
+from cm_mitsuba.io.files import load_mesh
+from cm_mitsuba.mesh.objects import TexturedMesh
+from cm_mitsuba.texture.regions import (GREY, TextureDataError, corner_uv, project_reference_image,
                                         sample_texture, texture_regions, transfer_colors)
 
 

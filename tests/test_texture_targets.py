@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cm_mitsuba.cameras import View
-from cm_mitsuba.poisson import poisson_blend
-from cm_mitsuba.texture import harmonize_texture
-from cm_mitsuba.texture_targets import albedo_targets, surface_links
+from cm_mitsuba.render.cameras import View
+from cm_mitsuba.geometry.poisson import poisson_blend
+from cm_mitsuba.texture.harmonize import harmonize_texture
+from cm_mitsuba.texture.targets import albedo_targets, surface_links
 
 RED, GREEN = np.array([0.8, 0.2, 0.2]), np.array([0.2, 0.8, 0.2])
 
@@ -59,8 +59,8 @@ def test_targets_meet_the_original_at_the_foot_and_keep_the_parts_gradients():
 def test_without_the_cut_at_the_silhouette_the_background_would_bleed_in():
     """The same blend with every neighbour linked: the rim of the box's top turns green-ward
     (what :func:`surface_links` prevents)."""
-    from cm_mitsuba.cameras import camera_rays
-    from cm_mitsuba.render import ray_cast
+    from cm_mitsuba.render.cameras import camera_rays
+    from cm_mitsuba.render.passes import ray_cast
 
     vertices, faces, new = plane_and_box()
     o, d = camera_rays(VIEW)

@@ -9,7 +9,7 @@ points are drawn by seed from five kinds of spot, each found from the geometry:
 ``concave``     one that lies below it (a crease, the neck of a part)
 ``thin``        one where the body is thin: a ray inward along -n leaves it within 8%
 ``seam``        a vertex on a texture seam (UVs split there); the mesh's own on untextured
-``protrusion``  a protrusion tip (:func:`~cm_mitsuba.procedural.protrusion_tips`): deletions
+``protrusion``  a protrusion tip (:func:`~cm_mitsuba.edit.shapes.protrusion_tips`): deletions
 ==============  ==========================================================================
 
 Part shapes cycle through cylinder, cone, sphere, box and torus handle at two sizes (12% and
@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .. import procedural as P
-from ..io import load_object, write_json
-from ..mesh import unique_rows, vertex_normals
+from ..edit import shapes as P
+from ..io.files import load_object, write_json
+from ..mesh.core import unique_rows, vertex_normals
 
 #: (folder, file) of the closed shared meshes; the open photoscan and the two-part avocado are
 #: bad-input cases, not edits.
@@ -115,7 +115,7 @@ def spot_candidates(vertices: np.ndarray, faces: np.ndarray, seam: np.ndarray, s
     out = {"convex": pick[rng.permutation(band)[:per_kind]].tolist(),
            "concave": pick[order[::-1][:per_kind]].tolist()}
     # thickness: first hit of a ray from just inside along -n
-    from ..render import ray_cast
+    from ..render.passes import ray_cast
 
     probe = pick[rng.permutation(len(pick))[:600]]
     hits, ok = ray_cast(v, f, v[probe] - 1e-4 * diag * n[probe], -n[probe])
@@ -127,7 +127,7 @@ def spot_candidates(vertices: np.ndarray, faces: np.ndarray, seam: np.ndarray, s
     out["seam"] = rng.permutation(on_seam)[:per_kind].tolist() if len(on_seam) else \
         pick[rng.permutation(len(pick))[:per_kind]].tolist()
     tips = P.protrusion_tips(v, f, count=per_kind)
-    from ..backends.procedural import TIP_PROMINENCE
+    from ..edit.backends.procedural import TIP_PROMINENCE
 
     out["protrusion"] = [int(tree.query(t.point)[1]) for t, prominence in tips if prominence >= TIP_PROMINENCE]
     return out

@@ -12,7 +12,7 @@
 Geometry (all lengths relative to M_o's bounding-box diagonal):
 
 * ``valid``: closed, edge-manifold, consistently oriented, no new self-intersections
-  (:func:`~cm_mitsuba.boolean.new_defects`); ``self_intersecting_pairs`` counts them all.
+  (:func:`~cm_mitsuba.geometry.boolean.new_defects`); ``self_intersecting_pairs`` counts them all.
 * ``verbatim_far``: share of M_o's faces farther than eps0 from V_in found verbatim (faces
   inside an edited region, ``region_*.ply``, are removed by the edit and not counted).
 * ``band_normal_p95`` / ``_mean`` (degrees): on the band (result faces within eps1 of V_in),
@@ -48,12 +48,12 @@ around the seam, and texture look-ups):
 * ``seam_albedo_*``: the same across the material boundary in the albedo pass (the texture
   alone: shaded, the seam also shows the new shape's own shading and shadow).
 * ``foot_*``: the same figures across the line where the result's surface leaves M_o's
-  (:func:`~cm_mitsuba.texture_seam.departed`: the foot of an inserted part, where the new
+  (:func:`~cm_mitsuba.texture.seam.departed`: the foot of an inserted part, where the new
   colours take over from M_o's texture; the material boundary above lies on M_o, where the
   texture is M_o's by construction), shaded and as ``foot_albedo_*``, the base colour alone
   (lighting and the part's own shadow left out).
 * ``albedo_speckle``: share of the new material's pixels that are isolated dots of another
-  colour in the albedo pass (:func:`~cm_mitsuba.texture_seam.speckle_share`).
+  colour in the albedo pass (:func:`~cm_mitsuba.texture.seam.speckle_share`).
 * ``on_original_de_median`` / ``_p95``: where new surface still lies on M_o, CIEDE2000
   between the new material's base colour and M_o's texture at the same points.
 * ``detail_kept``: share of M_e's lightness detail the inserted part's colours keep.
@@ -71,13 +71,16 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..boolean import clean_mesh, new_defects, orient_outward, signed_volume
-from ..color import delta_e2000, lab_from_srgb
-from ..io import InputError, load_glb_parts, load_mesh, read_image
-from ..mesh import sample_surface, verbatim_faces, vertex_normals
-from ..metrics import band_faces, band_figures, closest_points, dihedral_angles, mesh_validity
-from ..objects import TexturedMesh
-from ..texture_seam import closeup_views, render_closeups, seam_figures
+from ..geometry.boolean import new_defects, orient_outward
+from ..mesh.checks import clean_mesh
+from ..mesh.core import signed_volume
+from ..io.color import delta_e2000, lab_from_srgb
+from ..io.files import InputError, load_glb_parts, load_mesh, read_image
+from ..mesh.core import closest_points, sample_surface, verbatim_faces, vertex_normals
+from ..geometry.metrics import band_faces, band_figures, dihedral_angles
+from ..mesh.checks import mesh_validity
+from ..mesh.objects import TexturedMesh
+from ..texture.seam import closeup_views, render_closeups, seam_figures
 
 SEAM_RADIUS = 0.02       # x diagonal: "at the seam", for dihedral angles
 ON_ORIGINAL = 0.001      # x diagonal: new surface this close to M_o still lies on it
@@ -174,7 +177,7 @@ def _parts(files: CaseFiles) -> dict[str, TexturedMesh]:
 
 def _base_color_at(mesh: TexturedMesh, points: np.ndarray) -> np.ndarray:
     """sRGB base colour (glTF rules, factor folded in on reading) at the closest surface points."""
-    from ..texture_regions import transfer_colors
+    from ..texture.regions import transfer_colors
 
     return transfer_colors(points, mesh)
 
@@ -182,7 +185,7 @@ def _base_color_at(mesh: TexturedMesh, points: np.ndarray) -> np.ndarray:
 def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, reference: TexturedMesh,
                     samples: int = 6000, seed: int = 0) -> dict:
     """Texture-space figures of the new material: kept where it lies on M_o, detail elsewhere."""
-    from ..texture_metrics import detail_kept
+    from ..texture.metrics import detail_kept
 
     nan = float("nan")
     out = {"on_original_de_median": nan, "on_original_de_p95": nan, "on_original_points": 0, "detail_kept": nan}
@@ -192,7 +195,7 @@ def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, refe
     diag = float(np.linalg.norm(original.vertices.max(0) - original.vertices.min(0)))
     s = sample_surface(new.vertices, new.faces, samples, seed)
     colors = _base_color_at(new, s.points)
-    d_o = closest_points(s.points, *clean_mesh(original.vertices, original.faces))[0]
+    d_o = closest_points(s.points, *clean_mesh(original.vertices, original.faces)).distance
     on = d_o < ON_ORIGINAL * diag
     if on.sum() >= 20 and original.texture is not None:
         de = delta_e2000(lab_from_srgb(colors[on]), lab_from_srgb(_base_color_at(original, s.points[on])))
@@ -210,7 +213,7 @@ def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, refe
 
 def gltf_figures(path: Path) -> dict:
     """Structural problems of the GLB (Python check) and the Khronos validator's counts."""
-    from ..gltf import glb_problems, khronos_report
+    from ..io.glb import glb_problems, khronos_report
 
     out = {"gltf_problems": len(glb_problems(path))}
     khronos = khronos_report(path)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_path, read_image, write_image, write_json
-from ..texture_seam import delta_e_map
+from ..io.files import atomic_path, read_image, write_image, write_json
+from ..texture.seam import delta_e_map
 
 ROW_HEIGHT = 160
 #: The headline metrics: (record key path, label, which direction is worse)

@@ -1,0 +1,136 @@
+"""Outputs of geometry blending: fused meshes, per-view supervision images, loss curve, seam report."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from ..mesh.checks import self_intersecting_face_pairs
+from .boolean import BooleanResult
+from .blend import BlendResult
+from ..io.files import write_image, write_json, write_mesh, write_npy
+from .metrics import seam_metrics
+from ..plugins.sdf_normal import integrator_dict, outputs as sdf_outputs
+from ..mesh.core import verbatim_faces
+from .region import submesh
+from ..render.passes import normal_to_rgb
+from ..fields.sdfgrid import SDFGrid
+
+
+def render_sdf_normals(grid: SDFGrid, view) -> tuple[np.ndarray, np.ndarray]:
+    """n̂_t: the SDF's normal map (H,W,3) and coverage (H,W) from ``view``."""
+    integrator = mi.load_dict(integrator_dict(grid, max_steps=256))
+    with dr.suspend_grad():
+        image = np.array(mi.render(mi.load_dict({"type": "scene"}), sensor=view.sensor(1), integrator=integrator))
+    aov = sdf_outputs(image)
+    return aov["normal"], aov["coverage"][..., 0]
+
+
+def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple[np.ndarray, np.ndarray],
+                    original: tuple[np.ndarray, np.ndarray] | None = None, seed: int = 0) -> dict:
+    """Seam metrics of the fused mesh and, on the same band, of the plain Boolean result."""
+    ref = submesh(*reference, blend.regions.e_in_faces)
+    v_o = None if original is None else original[0]
+    diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
+    # self-intersections are searched where the mesh differs from the original only (the rest is
+    # the original's own, and a full search of a large mesh costs more than the blend)
+    common = dict(seam_points=boolean.seam_points, seam_radius=0.02 * diag, seed=seed,
+                  check_self_intersections=original is None)
+    fused = seam_metrics(blend.vertices, blend.faces, blend.band_mask, ref.vertices, ref.faces,
+                         boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
+    plain = seam_metrics(boolean.vertices, boolean.faces, blend.boolean_free, ref.vertices, ref.faces,
+                         boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
+    if original is not None:
+        for name, (v, f) in (("fused", (blend.vertices, blend.faces)), ("boolean", (boolean.vertices, boolean.faces))):
+            match = verbatim_faces(v, f, *original)[0]
+            report = fused if name == "fused" else plain
+            report["original_faces"] = len(original[1])
+            report["original_faces_verbatim"] = int(np.unique(match[match >= 0]).size)
+            # fuse_geometry already checked both meshes: no new self-intersections, or it would have failed
+            report["self_intersecting_pairs"] = 0 if blend.validated else \
+                int(len(self_intersecting_face_pairs(v, f, among=match < 0)))
+    return {"fused": fused, "boolean": plain, "output": "boolean" if blend.rejected else "blend",
+            "rejected": blend.rejected, "attempts": blend.attempts, "refrozen": blend.refrozen,
+            "notes": list(boolean.notes) + _kept_note(blend.attempts),
+            "iterations": blend.iterations_run,
+            "seconds": blend.seconds, "interrupted": blend.interrupted, "timings": blend.timings,
+            "eps0": blend.regions.eps0, "eps1": blend.regions.eps1}
+
+
+def _kept_note(attempts: list[dict]) -> list[str]:
+    """Say so when the band written is a warm start that beat the optimised bands, and when it was
+    bound to the meshes' exact distances instead of a grid."""
+    kept = [a for a in attempts if a.get("kept")]
+    if not kept:
+        return []
+    notes = []
+    if kept[0].get("field") == "mesh":
+        notes.append("the band was bound to the two meshes' exact distances, not to the warm start's grid "
+                     "(bound to the grid, it broke and had to give vertices back to the Boolean)")
+    if kept[0]["settings"].get("iterations") != 0:
+        return notes
+    others = [a["score"] for a in attempts if "score" in a and not a["kept"] and a["settings"].get("iterations") != 0]
+    beaten = f" (seam score {kept[0]['score']:.3g} against the optimised band's {min(others):.3g})" if others else ""
+    return notes + ["the warm start (M_e's field faded into M_t's), bound without optimising, made the better seam"
+                    f"{beaten} and was kept; loss_curve.png shows the optimisation it beat"]
+
+
+def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendResult,
+                          reference: tuple[np.ndarray, np.ndarray], original: tuple[np.ndarray, np.ndarray] | None = None,
+                          views: int | None = None) -> dict:
+    """Write fused.{ply,obj,glb}, boolean.ply, band.npy, per-view images, loss_curve.png, geometry.json."""
+    out = Path(out)
+    files = [write_mesh(out / f"fused.{ext}", blend.vertices, blend.faces) for ext in ("ply", "obj", "glb")]
+    files.append(write_mesh(out / "boolean.ply", boolean.vertices, boolean.faces))
+    files.append(write_npy(out / "band.npy", blend.band_mask))
+    files.append(write_npy(out / "seam_points.npy", boolean.seam_points))
+    for k, t in enumerate(blend.targets[:views]):
+        n_hat, cov = render_sdf_normals(blend.grid, t.view)
+        images = {"n_t": normal_to_rgb(t.n_t), "n_e": normal_to_rgb(t.n_e), "n_p": normal_to_rgb(t.n_p),
+                  "n_hat": normal_to_rgb(n_hat, cov), "mask": t.mask_opt.astype(np.float32)}
+        for name, img in images.items():
+            files.append(write_image(out / "views" / f"view{k}_{name}.png", img))
+    if blend.losses:
+        files.append(write_loss_curve(out / "loss_curve.png", blend.losses))
+    report = geometry_report(boolean, blend, reference, original)
+    report["files"] = [str(f) for f in files]
+    files.append(write_json(out / "geometry.json", report))
+    return report
+
+
+def write_loss_curve(path: Path, losses: list[float]) -> Path:
+    """L_geo per iteration, log scale, with a running median."""
+    # A bare Figure on the Agg canvas: pyplot (and the user's backend, e.g. a notebook's inline
+    # one) stays untouched.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from ..io.files import atomic_path
+
+    y = np.asarray(losses)
+    k = max(1, len(y) // 50)
+    smooth = np.array([np.median(y[max(0, i - k):i + k + 1]) for i in range(len(y))])
+    fig = Figure(figsize=(5, 3), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.semilogy(y, color="0.75", lw=0.8, label="L_geo")
+    ax.semilogy(smooth, color="C0", lw=1.5, label="running median")
+    ax.set_xlabel("iteration")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path
+
+
+def rejection_message(report: dict) -> str:
+    """The one line a caller raises when the blended mesh was rejected (see ``fuse_geometry``)."""
+    tries = len(report.get("attempts") or [None])
+    worse = all(r.startswith("worse than") for r in report["rejected"])
+    what = "a seam worse than the plain Boolean's" if worse else "an invalid mesh"
+    return (f"geometry blending produced {what} ({'; '.join(report['rejected'])}"
+            f"{f', in all {tries} tries' if tries > 1 else ''}); the plain Boolean result was written as "
+            "fused.* instead. Try more iterations or a finer grid (fusion.geometry.grid_resolution), or move "
+            "the edit away from thin parts")

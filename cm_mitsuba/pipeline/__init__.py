@@ -1,0 +1,1 @@
+"""The whole edit: one run (run) and many (batch). Imports every stage."""
