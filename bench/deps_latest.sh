@@ -41,8 +41,8 @@ echo "versions that differ from requirements.lock:" >&2
 
 # the core geometry tests: Boolean, preservation, blending, texture regions, export
 "$scratch/venv/bin/python" -m pytest -q -p no:cacheprovider -m "not slow" \
-  tests/test_boolean.py tests/test_preservation.py tests/test_geometry_blend.py \
-  tests/test_texture_regions.py tests/test_export.py "$@" > "$scratch/pytest.log" 2>&1
+  tests/geometry/test_boolean.py tests/geometry/test_preservation.py tests/geometry/test_geometry_blend.py \
+  tests/texture/test_texture_regions.py tests/texture/test_export.py "$@" > "$scratch/pytest.log" 2>&1
 status=$?
 tail -n 15 "$scratch/pytest.log" >&2
 summary=$(tail -n 1 "$scratch/pytest.log")

@@ -17,7 +17,8 @@ import cm_mitsuba  # noqa: F401  (selects libLLVM before Dr.Jit starts)
 import numpy as np
 
 from cm_mitsuba.edit import shapes as procedural
-from cm_mitsuba.geometry.blend import BlendConfig, band_edge_length, fuse_geometry
+from cm_mitsuba.config import GeometryConfig
+from cm_mitsuba.geometry.blend import band_edge_length, fuse_geometry
 from cm_mitsuba.geometry.outputs import geometry_report
 
 KEYS = ("dihedral_band_p95", "dihedral_band_max", "dihedral_seam_p95", "dihedral_seam_max",
@@ -34,7 +35,7 @@ def main() -> None:
     edit = procedural.builtin_case("sphere_cylinder_insert")
     t0 = time.perf_counter()
     boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, "union",
-                                   BlendConfig(iterations=args.iterations, progress=False))
+                                   GeometryConfig(iterations=args.iterations, progress=False))
     total = time.perf_counter() - t0
     report = geometry_report(boolean, blend, edit.reference, edit.original)
     # the loop time covers every optimised attempt; the band written may be a warm start (kept)
@@ -47,7 +48,7 @@ def main() -> None:
     scaling = {}
     for factor, label in ((2, "4x"), (4, "16x")):
         _, b = fuse_geometry(edit.original, edit.region, edit.reference, "union",
-                             BlendConfig(iterations=args.scale_iterations, bind_every=50, progress=False,
+                             GeometryConfig(iterations=args.scale_iterations, bind_every=50, progress=False,
                                          target_edge=base_edge / factor))
         scaling[label] = {"band_vertices": int(b.band_mask.sum()),
                           "seconds_per_iteration": b.timings["loop"] / max(ran(b), 1)}

@@ -1,6 +1,6 @@
 """Time poisson_blend against cv2.seamlessClone(NORMAL_CLONE) on 512² and 2048² RGB images.
 
-Both solve the same problem (see tests/test_poisson.py for the convention mapping): a disk
+Both solve the same problem (see tests/geometry/test_poisson.py for the convention mapping): a disk
 mask of a quarter of the image, source and target the same size, ``center`` at the mask's
 bounding-box centre, and ours blending under OpenCV's eroded mask. Median of 5 runs each, in
 one process, the two solvers taking turns (so both see the same machine load); one warm-up

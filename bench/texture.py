@@ -15,7 +15,8 @@ import sys
 import time
 
 import cm_mitsuba  # noqa: F401  (before drjit / mitsuba)
-from cm_mitsuba.texture.harmonize import HarmonizationConfig, harmonize_texture
+from cm_mitsuba.config import TextureConfig
+from cm_mitsuba.texture.harmonize import harmonize_texture
 from cm_mitsuba.texture.metrics import preserved_unchanged, striped_fusion_case, texture_report
 
 
@@ -33,7 +34,7 @@ def main(argv: list[str] | None = None) -> dict:
     pr_before = case["pr_colors"].copy()
     print(f"case: {len(case['new_points'])} new samples, {len(case['pr_points'])} preserved samples, "
           f"{case['new_colors'].shape[1]} channels")
-    cfg = HarmonizationConfig(iterations=args.iterations, field=args.field, seed=args.seed, progress=args.progress)
+    cfg = TextureConfig(iterations=args.iterations, field=args.field, seed=args.seed, progress=args.progress)
     res = harmonize_texture(case["new_points"], case["new_colors"], case["pr_points"], case["pr_colors"],
                             new_normals=case["new_normals"], config=cfg)
     print(f"harmonised: {args.iterations} iterations in {res.seconds:.1f} s ({res.residual!r})")

@@ -4,7 +4,7 @@
         --variant base '{"theta_image": 0}' --variant img20 '{"theta_image": 20}' [--cases spot-2 bob-2] [--spp 32]
 
 Each case's own files (``geometry/fused.ply``, ``aligned.ply``, the spec's mesh) go through
-:func:`cm_mitsuba.texture.fuse.fuse_texture` with :class:`HarmonizationConfig` overrides per
+:func:`cm_mitsuba.texture.fuse.fuse_texture` with :class:`TextureConfig` overrides per
 variant; the GLB it writes is read back by glTF's rules and rendered from the suite's close-ups
 (:func:`cm_mitsuba.texture.seam.seam_figures`). The geometry is the same for every variant, so
 the figures differ by the texture stage alone. Prints a line per case and variant, a table of
@@ -22,7 +22,7 @@ import numpy as np
 
 import cm_mitsuba  # noqa: F401  (before drjit / mitsuba)
 from cm_mitsuba.io.files import load_glb_parts, load_mesh, load_object
-from cm_mitsuba.texture.harmonize import HarmonizationConfig
+from cm_mitsuba.config import TextureConfig
 from cm_mitsuba.texture.fuse import fuse_texture
 from cm_mitsuba.texture.seam import closeup_views, render_closeups, seam_figures
 
@@ -42,7 +42,7 @@ def run_case(folder: Path, overrides: dict, out: Path, spp: int) -> dict:
     original = load_object(spec["mesh"])
     fused, reference = load_mesh(folder / "geometry" / "fused.ply"), load_mesh(folder / "aligned.ply")
     start = time.perf_counter()
-    _, report = fuse_texture(fused.vertices, fused.faces, original, reference, out, HarmonizationConfig(**overrides),
+    _, report = fuse_texture(fused.vertices, fused.faces, original, reference, out, TextureConfig(**overrides),
                              seed=spec.get("seed", 0))
     seconds = time.perf_counter() - start
     views = closeup_views(np.load(folder / "geometry" / "seam_points.npy"), fused.vertices, fused.faces, 3, 256)
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, help="a fidelity run's folder (bench/fidelity.py --out)")
     ap.add_argument("--variant", nargs=2, action="append", metavar=("NAME", "JSON"), required=True,
-                    help="a name and HarmonizationConfig overrides as JSON; repeat for each variant")
+                    help="a name and TextureConfig overrides as JSON; repeat for each variant")
     ap.add_argument("--cases", nargs="*", help="case names (default: every case with a fused.glb)")
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--out", default="out/texture_ablation")

@@ -171,7 +171,8 @@ def fuse(args: argparse.Namespace) -> dict:
     from .geometry.boolean import orient_outward
     from .mesh.checks import clean_mesh
     from .errors import InvalidResult
-    from .geometry.blend import BlendConfig, fuse_geometry
+    from .config import GeometryConfig
+    from .geometry.blend import fuse_geometry
     from .geometry.outputs import rejection_message, save_geometry_outputs
     from .io.files import check_output_folder, mesh_inputs, protected
 
@@ -185,7 +186,7 @@ def fuse(args: argparse.Namespace) -> dict:
     f_ref, flipped = orient_outward(*reference)
     reference = (reference[0], f_ref)
     check_overlap(*reference, *original, "the reference mesh")
-    cfg = BlendConfig(iterations=args.iterations, progress=not args.quiet, seed=args.seed)
+    cfg = GeometryConfig(iterations=args.iterations, progress=not args.quiet, seed=args.seed)
     with protected(inputs):
         boolean, blend = fuse_geometry(original, region, reference, args.operation, cfg)
         report = save_geometry_outputs(args.out, boolean, blend, reference, original)

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from enum import Enum
 from pathlib import Path
 
-from .errors import BadInput
+from .config import FusionConfig, SpecError, json_kind, typed_config, typed_value
 
 
 
@@ -74,10 +74,6 @@ class Operation(str, Enum):
 
 _OPERATION_ALIASES = {"union": "insert", "difference": "delete"}
 OPERATIONS = tuple(op.value for op in Operation)
-
-
-class SpecError(BadInput):
-    """An edit spec is malformed; the message names the field and what is allowed."""
 
 
 @dataclass
@@ -145,7 +141,7 @@ class EditSpec:
     camera: Camera = field(default_factory=Camera)
     editor: Backend = field(default_factory=Backend)
     lifter: Backend = field(default_factory=Backend)
-    fusion: dict = field(default_factory=dict)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
     seed: int = 0
 
     def __post_init__(self):
@@ -161,11 +157,11 @@ class EditSpec:
         self.operation = Operation.of(self.operation)
         if self.operation == "drag" and not self.arrows:
             raise SpecError("a drag edit needs at least one arrow: \"arrows\": [{\"start\": [x, y], \"end\": [x, y]}]")
-        if not isinstance(self.fusion, dict):
-            raise SpecError(f"fusion must be a JSON object of options, got {_kind(self.fusion)}")
+        self.fusion = FusionConfig.parse(self.fusion)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The spec as JSON-ready data that :func:`spec_from_dict` reads back to an equal spec."""
+        return {**asdict(self), "operation": self.operation.value, "fusion": self.fusion.to_dict()}
 
     def __repr__(self) -> str:
         what = f"object={self.object!r} of {Path(self.scene).name}" if self.object else f"mesh={self.mesh!r}"
@@ -173,83 +169,11 @@ class EditSpec:
                 f"lifter={self.lifter.name}, prompt={self.prompt!r})")
 
 
-def _kind(value) -> str:
-    return "a list" if isinstance(value, list) else "an object" if isinstance(value, dict) else \
-        f"{type(value).__name__} {value!r}"
-
-
-def typed_value(value, annotation, where: str):
-    """``value`` checked against a dataclass field's annotation (int, float, bool, str, tuples of
-    numbers, ``X | None``), converted where JSON cannot say it (a list for a tuple); SpecError else."""
-    import typing
-
-    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return typed_value(value, inner[0], where)
-    if annotation is bool:
-        if not isinstance(value, bool):
-            raise SpecError(f"{where} must be true or false, got {_kind(value)}")
-        return value
-    if annotation is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise SpecError(f"{where} must be an integer, got {_kind(value)}")
-        return value
-    if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
-            raise SpecError(f"{where} must be a number, got {_kind(value)}")
-        return float(value)
-    if annotation is str:
-        if not isinstance(value, str):
-            raise SpecError(f"{where} must be a string, got {_kind(value)}")
-        return value
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise SpecError(f"{where} must be a list, got {_kind(value)}")
-        items = list(value)
-        if args and args[-1] is not Ellipsis and len(items) != len(args):
-            raise SpecError(f"{where} must have {len(args)} entries, got {len(items)}")
-        kinds = [args[0]] * len(items) if args and args[-1] is Ellipsis else list(args)
-        return tuple(typed_value(x, k, f"{where}[{i}]") for i, (x, k) in enumerate(zip(items, kinds)))
-    if origin is dict or annotation is dict:
-        if not isinstance(value, dict):
-            raise SpecError(f"{where} must be a JSON object, got {_kind(value)}")
-        return dict(value)
-    return value
-
-
-def typed_config(cls, options, where: str, skip: tuple[str, ...] = ()):
-    """A ``cls`` dataclass (a stage's configuration) from JSON-like ``options``: unknown keys are
-    named with the allowed ones, every value is type-checked (:func:`typed_value`) and the class'
-    own range checks turn into SpecError naming ``where``."""
-    import dataclasses
-    import typing
-
-    if not isinstance(options, dict):
-        raise SpecError(f"{where} must be a JSON object, got {_kind(options)}")
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in skip}
-    unknown = sorted(set(options) - set(fields))
-    if unknown:
-        raise SpecError(f"unknown setting(s) {unknown} in {where}; allowed: {', '.join(sorted(fields))}")
-    missing = [k for k, f in fields.items() if f.default is dataclasses.MISSING
-               and f.default_factory is dataclasses.MISSING and k not in options]
-    if missing:
-        raise SpecError(f"{where} needs {', '.join(repr(k) for k in missing)}")
-    hints = typing.get_type_hints(cls)
-    values = {k: typed_value(v, hints[k], f"{where}.{k}") for k, v in options.items()}
-    try:
-        return cls(**values)
-    except (ValueError, TypeError) as exc:
-        raise SpecError(f"{where}: {exc}") from None
-
-
 def _backend(value, role: str) -> Backend:
     if isinstance(value, str):
         return Backend(value)
     if not isinstance(value, dict):
-        raise SpecError(f'"{role}" must be a backend name or {{"name": ..., "options": {{...}}}}, got {_kind(value)}')
+        raise SpecError(f'"{role}" must be a backend name or {{"name": ..., "options": {{...}}}}, got {json_kind(value)}')
     backend = typed_config(Backend, value, role)
     if not isinstance(backend.options, dict):
         raise SpecError(f"{role}.options must be a JSON object")
@@ -265,7 +189,7 @@ def spec_from_dict(data: dict, base: str | os.PathLike | None = None) -> EditSpe
     by :func:`cm_mitsuba.pipeline.run.check_spec` (run_edit calls it first).
     """
     if not isinstance(data, dict):
-        raise SpecError(f"an edit spec must be a JSON object, got {_kind(data)}")
+        raise SpecError(f"an edit spec must be a JSON object, got {json_kind(data)}")
     known = set(EditSpec.__dataclass_fields__)
     unknown = set(data) - known
     if unknown:
@@ -288,7 +212,7 @@ def spec_from_dict(data: dict, base: str | os.PathLike | None = None) -> EditSpe
     d["camera"] = typed_config(Camera, d.get("camera", {}), "camera")
     arrows = d.get("arrows", [])
     if not isinstance(arrows, list):
-        raise SpecError(f'"arrows" must be a list of {{"start": [x, y], "end": [x, y]}}, got {_kind(arrows)}')
+        raise SpecError(f'"arrows" must be a list of {{"start": [x, y], "end": [x, y]}}, got {json_kind(arrows)}')
     d["arrows"] = [typed_config(Arrow, a, f"arrows[{i}]") for i, a in enumerate(arrows)]
     d["editor"] = _backend(d.get("editor", "procedural"), "editor")
     d["lifter"] = _backend(d.get("lifter", "procedural"), "lifter")
@@ -297,7 +221,7 @@ def spec_from_dict(data: dict, base: str | os.PathLike | None = None) -> EditSpe
     for key, value in d["scene_params"].items():
         if isinstance(value, (dict, list)) or value is None:
             raise SpecError(f"scene_params.{key} must be a number, string or boolean (a <default> value of the "
-                            f"scene), got {_kind(value)}")
+                            f"scene), got {json_kind(value)}")
     if base is not None:  # file options of backends (the files backend) are relative to the spec too
         for backend in (d["editor"], d["lifter"]):
             for key in ("image", "mesh"):

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import igl
 import numpy as np
 import trimesh
 from scipy import ndimage, sparse
@@ -27,9 +26,10 @@ from scipy.sparse import csgraph
 from skimage import measure
 
 from ..errors import BadInput
-from ..spec import Operation
+from ..fields.sdfgrid import narrow_band_distance, signed_distance
 from ..mesh import objects
 from ..mesh.core import checked_arrays, signed_volume, vertex_normals
+from ..spec import Operation
 
 Mesh = tuple[np.ndarray, np.ndarray]
 
@@ -73,10 +73,7 @@ def bounding_diagonal(vertices: np.ndarray) -> float:
 
 def mesh_signed_distance(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Signed distance (negative inside) from ``points`` (N,3) to a closed mesh."""
-    if len(points) == 0:
-        return np.zeros(0)
-    return igl.signed_distance(np.ascontiguousarray(points, np.float64), vertices, faces,
-                               igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)[0]
+    return signed_distance(vertices, faces, points, "pseudonormal")
 
 
 def _volume_centroid(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -416,11 +413,12 @@ def place_primitive(kind: str, vertices: np.ndarray, faces: np.ndarray, at: Surf
 # ----------------------------------------------------------------------------------------
 
 @dataclass(repr=False)
-class GridSDF:
-    """Signed distances on a regular grid: ``values[i,j,k]`` at ``origin + spacing*(i,j,k)``.
+class DistanceGrid:
+    """Signed distances on a regular grid, in numpy: ``values[i,j,k]`` at ``origin + spacing*(i,j,k)``.
 
     Values are exact within ``band`` of the zero level set and interpolated (sign-correct)
-    farther away.
+    farther away. The procedural edits' ground truth; the Dr.Jit-traced grid the geometry stage
+    optimises is :class:`~cm_mitsuba.fields.sdfgrid.SDFGrid`.
     """
 
     values: np.ndarray
@@ -445,21 +443,21 @@ class GridSDF:
         axes = [self.origin[a] + self.spacing * np.arange(n) for a, n in enumerate(self.values.shape)]
         return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
-    def union(self, part: "Primitive", blend: float) -> "GridSDF":
+    def union(self, part: "Primitive", blend: float) -> "DistanceGrid":
         """This field smooth-unioned (radius ``blend``) with a primitive's exact distance."""
         other = part.signed_distance(self.points()).reshape(self.values.shape)
-        return GridSDF(smooth_union(self.values, other, blend), self.origin, self.spacing, self.band)
+        return DistanceGrid(smooth_union(self.values, other, blend), self.origin, self.spacing, self.band)
 
-    def shifted(self, shift) -> "GridSDF":
+    def shifted(self, shift) -> "DistanceGrid":
         """The field resampled (trilinearly) on the lattice moved by ``shift`` cells, so its
         marching-cubes surface has new vertices everywhere while its geometry barely moves."""
         shift = np.asarray(shift, np.float64)
         idx = np.meshgrid(*(np.arange(n) + s for n, s in zip(self.values.shape, shift)), indexing="ij")
         values = ndimage.map_coordinates(self.values, idx, order=1, mode="nearest")
-        return GridSDF(values, self.origin + shift * self.spacing, self.spacing, self.band)
+        return DistanceGrid(values, self.origin + shift * self.spacing, self.spacing, self.band)
 
     def __repr__(self) -> str:
-        return f"GridSDF(shape={self.values.shape}, spacing={self.spacing:.4g}, band={self.band:.4g})"
+        return f"DistanceGrid(shape={self.values.shape}, spacing={self.spacing:.4g}, band={self.band:.4g})"
 
 
 def grid_points(lo: np.ndarray, hi: np.ndarray, resolution: int):
@@ -471,23 +469,11 @@ def grid_points(lo: np.ndarray, hi: np.ndarray, resolution: int):
 
 
 def mesh_grid_sdf(vertices, faces, origin, spacing, shape, band: float, coarse: int = 3) -> np.ndarray:
-    """Signed distance of a closed mesh on a grid, exact within ``band`` of its surface.
-
-    A grid ``coarse`` times sparser is evaluated first; the fine grid is evaluated only where
-    the trilinear coarse estimate comes within ``band`` (plus the coarse interpolation error)
-    of zero, which cuts the libigl queries by an order of magnitude.
-    """
-    cshape = tuple((n - 1) // coarse + 2 for n in shape)
-    axes = [origin[a] + spacing * coarse * np.arange(cshape[a]) for a in range(3)]
-    cpts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    cvals = mesh_signed_distance(vertices, faces, cpts).reshape(cshape)
-    fine_idx = np.meshgrid(*(np.arange(n) / coarse for n in shape), indexing="ij", sparse=False)
-    values = ndimage.map_coordinates(cvals, fine_idx, order=1, mode="nearest")
-    # Trilinear interpolation of a 1-Lipschitz field errs by at most half a cell diagonal.
-    near = np.abs(values) < band + coarse * spacing * np.sqrt(3) / 2
-    ijk = np.stack(np.nonzero(near), 1)
-    values[near] = mesh_signed_distance(vertices, faces, origin + spacing * ijk)
-    return values
+    """Signed distance of a closed mesh on a grid, exact within ``band`` of its surface (the
+    pseudonormal sign, exact for a closed mesh); beyond, a coarse grid's trilinear estimate:
+    :func:`~cm_mitsuba.fields.sdfgrid.narrow_band_distance`."""
+    axes = [origin[a] + spacing * np.arange(n) for a, n in enumerate(shape)]
+    return narrow_band_distance(vertices, faces, axes, spacing, band, coarse, sign="pseudonormal", conservative=False)
 
 
 def smooth_union(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
@@ -496,11 +482,11 @@ def smooth_union(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
     return np.minimum(a, b) - h * h * k / 4.0
 
 
-def body_grid_sdf(vertices, faces, lo, hi, resolution: int, blend: float) -> GridSDF:
+def body_grid_sdf(vertices, faces, lo, hi, resolution: int, blend: float) -> DistanceGrid:
     """Grid SDF of a closed mesh over [lo, hi], exact where blends act and offsets re-extract."""
     origin, spacing, shape = grid_points(lo, hi, resolution)
     band = max(blend, MAX_OFFSET_FRAC * bounding_diagonal(vertices)) + 2 * spacing
-    return GridSDF(mesh_grid_sdf(vertices, faces, origin, spacing, shape, band), origin, spacing, band)
+    return DistanceGrid(mesh_grid_sdf(vertices, faces, origin, spacing, shape, band), origin, spacing, band)
 
 
 # ----------------------------------------------------------------------------------------
@@ -519,7 +505,7 @@ class ProceduralEdit:
     ``seam_hint``        :class:`SurfacePoint` where the edit sits.
     ``part``             the :class:`Primitive` inserted (or the bump deleted).
     ``edit_radius``      radius around ``seam_hint.point`` outside which M_e follows M_o.
-    ``reference_sdf``    :class:`GridSDF` that M_e was extracted from.
+    ``reference_sdf``    :class:`DistanceGrid` that M_e was extracted from.
     ``mismatch``         how M_e was perturbed on purpose: ``{'mode': 'none'|'offset'|'scale',
                          'offset': distance, 'offset_frac': distance / diagonal, 'scale': s}``.
     ===================  ================================================================
@@ -532,7 +518,7 @@ class ProceduralEdit:
     seam_hint: SurfacePoint
     part: Primitive
     edit_radius: float
-    reference_sdf: GridSDF
+    reference_sdf: DistanceGrid
     mismatch: dict = field(default_factory=lambda: {"mode": "none", "offset": 0.0, "offset_frac": 0.0, "scale": 1.0})
 
     @property

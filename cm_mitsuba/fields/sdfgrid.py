@@ -243,8 +243,11 @@ class SDFGrid:
         else:
             lo, hi = bbox
         grid = cls(np.zeros(_resolution(resolution)[::-1], np.float32), lo, hi)
-        values = _narrow_band_distance(v, f.astype(np.int64), grid, band * float(grid.voxel_size.max()))
-        return cls(values, grid.bbox_min, grid.bbox_max)
+        res = grid.resolution
+        axes = [grid.bbox_min[a] + grid.voxel_size[a] * np.arange(res[a]) for a in range(3)]
+        values = narrow_band_distance(v, f.astype(np.int64), axes, grid.voxel_size, band * float(grid.voxel_size.max()))
+        # (x, y, z) "ij" order -> storage (z, y, x)
+        return cls(values.transpose(2, 1, 0).astype(np.float32), grid.bbox_min, grid.bbox_max)
 
     # ----------------------------------------------------------------- files
 
@@ -292,36 +295,47 @@ class SDFGrid:
         return cls(values, lo if bbox_min is None else bbox_min, hi if bbox_max is None else bbox_max)
 
 
-def _signed_distance(v: np.ndarray, f: np.ndarray, points: np.ndarray) -> np.ndarray:
+def narrow_band_distance(v: np.ndarray, f: np.ndarray, axes: Sequence[np.ndarray], spacing, band: float,
+                         coarse: int = 4, sign: str = "winding", conservative: bool = True) -> np.ndarray:
+    """Signed distances (negative inside) of a mesh at the lattice ``axes`` (three node-coordinate
+    arrays, ``spacing`` apart: a number or one per axis), shape (len x, len y, len z): exact within
+    ``band`` of the surface.
+
+    A grid ``coarse`` times sparser is evaluated first and interpolated trilinearly; only the
+    nodes whose estimate comes within ``band`` plus the interpolation's worst error (half a coarse
+    cell's diagonal, the field being 1-Lipschitz) are evaluated exactly, which cuts the libigl
+    queries by about 10x. Beyond, the estimate is kept, shrunk toward zero by that error when
+    ``conservative`` (it never overstates the distance: sphere tracing stays safe).
+    ``sign``: ``"winding"`` (fast winding number, robust to small defects) or ``"pseudonormal"``.
+    """
+    from scipy.interpolate import RegularGridInterpolator
+
+    res = [len(a) for a in axes]
+    picks = [np.unique(np.r_[np.arange(0, n, coarse), n - 1]) for n in res]
+    coarse_axes = [np.asarray(axes[a])[picks[a]] for a in range(3)]
+    cpts = np.stack(np.meshgrid(*coarse_axes, indexing="ij"), -1).reshape(-1, 3)
+    cvals = signed_distance(v, f, cpts, sign).reshape([len(p) for p in picks])
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    estimate = RegularGridInterpolator(coarse_axes, cvals)(pts)
+    err = 0.5 * coarse * float(np.linalg.norm(np.broadcast_to(np.asarray(spacing, np.float64), (3,))))
+    near = np.abs(estimate) < band + err
+    values = estimate - np.sign(estimate) * err if conservative else estimate
+    values[near] = signed_distance(v, f, pts[near], sign)
+    return values.reshape(res)
+
+
+def signed_distance(v: np.ndarray, f: np.ndarray, points: np.ndarray, sign: str = "winding") -> np.ndarray:
+    """(N,) signed distance (negative inside) from ``points`` to a triangle mesh (libigl); the sign
+    from the fast winding number (``"winding"``) or the pseudonormal (``"pseudonormal"``, exact for
+    a closed, clean mesh)."""
     import igl
 
     if len(points) == 0:
         return np.zeros(0)
-    s, *_ = igl.signed_distance(np.ascontiguousarray(points, np.float64), v, f,
-                                sign_type=igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
-    return s
-
-
-def _narrow_band_distance(v: np.ndarray, f: np.ndarray, grid: SDFGrid, band: float,
-                          coarse: int = 4) -> np.ndarray:
-    """(Rz, Ry, Rx) signed distances: exact within ``band`` of the surface, conservative beyond."""
-    from scipy.interpolate import RegularGridInterpolator
-
-    res = grid.resolution
-    axes = [grid.bbox_min[a] + grid.voxel_size[a] * np.arange(res[a]) for a in range(3)]
-    picks = [np.unique(np.r_[np.arange(0, n, coarse), n - 1]) for n in res]
-    coarse_axes = [axes[a][picks[a]] for a in range(3)]
-    cpts = np.stack(np.meshgrid(*coarse_axes, indexing="ij"), -1).reshape(-1, 3)
-    cvals = _signed_distance(v, f, cpts).reshape([len(p) for p in picks])
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    estimate = RegularGridInterpolator(coarse_axes, cvals)(pts)
-    # Trilinear interpolation of a 1-Lipschitz field errs by at most half a coarse cell's diagonal.
-    err = 0.5 * coarse * float(np.linalg.norm(grid.voxel_size))
-    near = np.abs(estimate) < band + err
-    values = estimate - np.sign(estimate) * err
-    values[near] = _signed_distance(v, f, pts[near])
-    # (x, y, z) "ij" order -> storage (z, y, x)
-    return values.reshape(res).transpose(2, 1, 0).astype(np.float32)
+    kind = {"winding": igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER,
+            "pseudonormal": igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL}[sign]
+    return igl.signed_distance(np.ascontiguousarray(points, np.float64), np.asarray(v, np.float64),
+                               np.asarray(f, np.int64), sign_type=kind)[0]
 
 
 def _resolution(resolution: int | Sequence[int]) -> tuple[int, int, int]:

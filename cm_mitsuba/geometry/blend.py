@@ -26,6 +26,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..mesh.checks import MeshDefectError, self_intersecting_face_pairs
+from ..config import GeometryConfig
 from ..spec import Operation
 from .boolean import ORIGINAL, BooleanMergeError, BooleanResult, boolean_merge, new_defects, refine_mesh, validate_operand
 from ..render.cameras import View, rig
@@ -37,36 +38,6 @@ from ..render.passes import render_mesh_passes
 from ..mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
 from ..fields.sdfgrid import SDFGrid
 from ..plugins.sdf_normal import integrator_dict, outputs as sdf_outputs
-
-
-@dataclass
-class BlendConfig:
-    """Settings of :func:`blend_geometry`; distances are fractions of the merged mesh's diagonal."""
-
-    iterations: int = 1000
-    views: int = 8
-    elevations: tuple[float, ...] = (35.0, 65.0)
-    image_size: int = 96
-    grid_resolution: int = 64
-    learning_rate: float = 0.05       # × voxel size per step (Adam)
-    smooth_weight: float = 0.1        # λ1: Laplacian energy (in voxel units) of the grid inside the band
-    eikonal_weight: float = 0.1       # λ2
-    eps0: float | None = None         # M_t^in / M_e^in radius (default: region.py's 0.08)
-    eps1: float | None = None         # M_t^opt radius (default: region.py's 0.05)
-    target_edge: float | None = None  # band edge length; default: band_edge_length()
-    falloff: float = 0.4              # fraction of eps1 over which the SDF's freedom fades to 0
-    warm_start: bool = True           # initialise the band's SDF as a blend of M_t's and M_e's
-    exact_rebind: bool = True         # a warm start whose band broke is bound to the exact blend too (MeshBlendField)
-    remesh_iterations: int = 4
-    bind_every: int = 250             # keep the grid of the lowest recent loss, checked every so many steps
-    settle: bool = True               # put the band back on M_t where M_e keeps its shape (see settle)
-    keep_coincident: bool = True      # M_o's faces that M_e lies on stay frozen (see coincident_original)
-    seed: int = 0
-    progress: bool = True
-
-    def __post_init__(self):
-        if self.iterations < 0 or self.views < 1 or self.image_size < 8 or self.grid_resolution < 8:
-            raise ValueError("BlendConfig: need iterations >= 0, views >= 1, image_size >= 8, grid_resolution >= 8")
 
 
 @dataclass
@@ -186,7 +157,7 @@ class MeshBlendField:
     thin wall); the meshes' own distances keep such parts exactly. Bound to this field, the band
     keeps sharper seams than on the grid and is not more often valid, but some bands that broke
     on the grid bind cleanly on it (finding 13 of ``docs/geometry_fidelity.md``): it is the
-    second try of a warm start whose band broke (``BlendConfig.exact_rebind``). Both
+    second try of a warm start whose band broke (``GeometryConfig.exact_rebind``). Both
     meshes are cut down to the faces within ``box`` first, so each query's AABB tree is small;
     distances are signed by pseudonormals, which hold on a cut-down (open) mesh wherever the
     closest point is not on the cut, i.e. for points well inside ``box``. ``sdf`` and ``grad``
@@ -338,7 +309,7 @@ def band_edge_length(vt, ft, regions: IntersectionRegions, ve, fe) -> float:
     return float(np.clip(reference, 0.5 * merged, merged))
 
 
-def _default_eps0(boolean: BooleanResult, cfg: BlendConfig) -> float | None:
+def _default_eps0(boolean: BooleanResult, cfg: GeometryConfig) -> float | None:
     """eps0 for a deletion grows to take in its whole cut surface (a cap has no original to keep)."""
     if cfg.eps0 is not None or boolean.operation is not Operation.DELETE:
         return cfg.eps0
@@ -575,14 +546,14 @@ def untangle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, sdf, gra
 # ---------------------------------------------------------- the optimisation
 
 def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, reference_faces: np.ndarray,
-                   config: BlendConfig | None = None, regions: IntersectionRegions | None = None) -> BlendResult:
+                   config: GeometryConfig | None = None, regions: IntersectionRegions | None = None) -> BlendResult:
     """Fuse the Boolean result with the aligned reference mesh M_e around the seam.
 
     Returns the band re-made from the optimised SDF; all vertices outside
     M_t^opt keep the Boolean's coordinates. Ctrl-C stops the optimisation and
     returns the mesh bound at the best loss seen so far.
     """
-    cfg = config or BlendConfig()
+    cfg = config or GeometryConfig()
     start = time.perf_counter()
     vt, ft = boolean.vertices, boolean.faces
     ve, fe = np.asarray(reference_vertices, np.float64), np.asarray(reference_faces, np.int64)
@@ -597,28 +568,9 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     free_faces = free[ft].all(axis=1)
     target_edge = cfg.target_edge or band_edge_length(vt, ft, regions, ve, fe)
 
-    # ------------------------- Local SDF around M_t^in -------------------------
-    tin_points = vt[regions.t_in | free]
-    extent = float(np.max(tin_points.max(0) - tin_points.min(0)))
-    lo, hi = band_box(tin_points, 0.06 * extent + 3 * target_edge)
-    grid = SDFGrid.from_mesh(vt, ft, cfg.grid_resolution, bbox=(lo, hi))
+    grid, (lo, hi), node_free = _band_grid((vt, ft), (ve, fe), free, regions, target_edge, cfg)
     voxel = float(grid.voxel_size.min())
-    weight = node_weights(grid, vt[free], vt[~free], cfg.falloff * regions.eps1)
-    node_free = mi.Float(weight.astype(np.float32))
-    if cfg.warm_start:
-        # Start from M_t's field outside, M_e's inside, blended along the same fade: the normal loss
-        # then refines a nearby surface instead of integrating the whole offset from normals alone.
-        reference_grid = SDFGrid.from_mesh(ve, fe, cfg.grid_resolution, bbox=(lo, hi))
-        w = weight.reshape(grid.shape)  # node_positions() is in storage order
-        grid.values = mi.TensorXf(((1 - w) * grid.to_numpy() + w * reference_grid.to_numpy()).astype(np.float32))
-
-    # ---------------------------- Supervision ---------------------------------
-    axis = _mean_normal(vt, ft, free_faces)
-    views = rig(vt[free], n_views=cfg.views, elevations=cfg.elevations, axis=tuple(axis),
-                resolution=cfg.image_size, fill=0.8)
-    targets = all_view_targets((vt, ft), (ve, fe), free_faces, regions.t_in_faces, views)
-    # a view that sees none of the band supervises nothing: its iterations go to the others
-    targets = [t for t in targets if t.weight.any()] or targets
+    targets = _supervision((vt, ft), (ve, fe), free, free_faces, regions, cfg)
     views = [t.view for t in targets]
     sensors = [v.sensor(1) for v in views]
     tgt = [(mi.TensorXf(t.n_p), mi.TensorXf(t.weight.astype(np.float32)), mi.TensorXf(t.depth_t)) for t in targets]
@@ -651,17 +603,10 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
                 image = mi.render(scene, params, sensor=sensors[k], integrator=integrator, spp=1, seed=it)
                 aov = sdf_outputs(image)
                 n_hat, cov, depth = aov["normal"], aov["coverage"][:, :, 0], aov["depth"][:, :, 0]
-                n_p, weight, depth_t = tgt[k]
-                w = weight * cov * dr.select(dr.abs(dr.detach(depth) - depth_t) < depth_tol, 1.0, 0.0)
-                diff = n_hat - n_p
-                l_poisson = dr.sum(w * dr.sum(dr.square(diff), axis=-1)) / dr.maximum(dr.sum(w.array), 1.0)
+                l_poisson = poisson_normal_loss(n_hat, cov, depth, *tgt[k], depth_tol)
                 grid.values = params["grid"]
-                # L_smooth on the change from the warm start, not on the field: the field's own
-                # Laplacian is large at the seam's fillet and along medial ridges, and smoothing it
-                # flattened the fillet and pulled the band off M_e (the loss started 40x above
-                # L_poisson). On the change it still damps noise and the node checkerboard.
-                l_smooth = laplacian_energy(grid.values - initial, grid.shape, node_free) / voxel ** 2
-                l_eik = _band_eikonal(grid, node_free, it)
+                l_smooth = smoothness_loss(grid, initial, node_free)
+                l_eik = eikonal_band_loss(grid, node_free)
                 loss = l_poisson + cfg.smooth_weight * l_smooth + cfg.eikonal_weight * l_eik
                 dr.backward(loss)
                 # Adam normalises gradient magnitudes, so the fade-out must scale the *step*.
@@ -724,8 +669,59 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     return result
 
 
-def _band_eikonal(grid: SDFGrid, node_free: mi.Float, it: int) -> mi.Float:
-    """(|∇f| − 1)² averaged over the band's nodes."""
+def _band_grid(boolean_mesh, reference_mesh, free: np.ndarray, regions: IntersectionRegions, target_edge: float,
+               cfg: GeometryConfig) -> tuple[SDFGrid, tuple[np.ndarray, np.ndarray], mi.Float]:
+    """The local SDF grid around M_t^in, its box and each node's freedom (:func:`node_weights`).
+    With ``warm_start`` the grid starts as M_t's field outside and M_e's inside, blended along
+    the same fade: the normal loss then refines a nearby surface instead of integrating the whole
+    offset from normals alone."""
+    (vt, ft), (ve, fe) = boolean_mesh, reference_mesh
+    tin_points = vt[regions.t_in | free]
+    extent = float(np.max(tin_points.max(0) - tin_points.min(0)))
+    lo, hi = band_box(tin_points, 0.06 * extent + 3 * target_edge)
+    grid = SDFGrid.from_mesh(vt, ft, cfg.grid_resolution, bbox=(lo, hi))
+    weight = node_weights(grid, vt[free], vt[~free], cfg.falloff * regions.eps1)
+    if cfg.warm_start:
+        reference_grid = SDFGrid.from_mesh(ve, fe, cfg.grid_resolution, bbox=(lo, hi))
+        w = weight.reshape(grid.shape)  # node_positions() is in storage order
+        grid.values = mi.TensorXf(((1 - w) * grid.to_numpy() + w * reference_grid.to_numpy()).astype(np.float32))
+    return grid, (lo, hi), mi.Float(weight.astype(np.float32))
+
+
+def _supervision(boolean_mesh, reference_mesh, free: np.ndarray, free_faces: np.ndarray,
+                 regions: IntersectionRegions, cfg: GeometryConfig) -> list[ViewTargets]:
+    """The views round the band and their targets; a view that sees none of the band supervises
+    nothing, and its iterations go to the others."""
+    vt, ft = boolean_mesh
+    axis = _mean_normal(vt, ft, free_faces)
+    views = rig(vt[free], n_views=cfg.views, elevations=cfg.elevations, axis=tuple(axis),
+                resolution=cfg.image_size, fill=0.8)
+    targets = all_view_targets(boolean_mesh, reference_mesh, free_faces, regions.t_in_faces, views)
+    return [t for t in targets if t.weight.any()] or targets
+
+
+# ------------------------------------------------------------------ the losses
+
+def poisson_normal_loss(n_hat: mi.TensorXf, coverage: mi.TensorXf, depth: mi.TensorXf, n_p: mi.TensorXf,
+                        weight: mi.TensorXf, depth_t: mi.TensorXf, depth_tol: float) -> mi.Float:
+    """L_poisson: the rendered normals ``n_hat`` against the Poisson-blended ``n_p``, over the
+    target's pixels that the SDF covers at about M_t's depth (a pixel whose ray hits another part
+    of the surface compares two different points)."""
+    w = weight * coverage * dr.select(dr.abs(dr.detach(depth) - depth_t) < depth_tol, 1.0, 0.0)
+    diff = n_hat - n_p
+    return dr.sum(w * dr.sum(dr.square(diff), axis=-1)) / dr.maximum(dr.sum(w.array), 1.0)
+
+
+def smoothness_loss(grid: SDFGrid, initial: mi.TensorXf, node_free: mi.Float) -> mi.Float:
+    """L_smooth: the Laplacian energy of the change from the warm start, in voxel units. On the
+    change, not on the field: the field's own Laplacian is large at the seam's fillet and along
+    medial ridges, and smoothing it flattened the fillet and pulled the band off M_e (the loss
+    started 40x above L_poisson); on the change it still damps noise and the node checkerboard."""
+    return laplacian_energy(grid.values - initial, grid.shape, node_free) / float(grid.voxel_size.min()) ** 2
+
+
+def eikonal_band_loss(grid: SDFGrid, node_free: mi.Float) -> mi.Float:
+    """L_eikonal: (|∇f| − 1)² averaged over the band's nodes."""
     g = dr.norm(grid.gradient(grid.node_positions()))
     return dr.sum(node_free * dr.square(g - 1.0)) / dr.maximum(dr.sum(node_free), 1.0)
 
@@ -740,7 +736,7 @@ def _mean_normal(vertices: np.ndarray, faces: np.ndarray, face_mask: np.ndarray)
     return n / norm if norm > 1e-12 else np.array([0.0, 1.0, 0.0])
 
 
-def _progress(cfg: BlendConfig):
+def _progress(cfg: GeometryConfig):
     """A progress bar on a terminal; in a log (no TTY), one line saying what runs."""
     import sys
 
@@ -759,7 +755,7 @@ REFINE_MARGIN = 3.0
 
 
 def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tuple[np.ndarray, np.ndarray],
-                  operation: Operation | str = Operation.INSERT, config: BlendConfig | None = None,
+                  operation: Operation | str = Operation.INSERT, config: GeometryConfig | None = None,
                   check_region: bool = True) -> tuple[BooleanResult, BlendResult]:
     """Boolean merge (region refined to M_o's resolution first), then Poisson geometry blending.
 
@@ -790,7 +786,7 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     # M_o's resolution is needed where the band will be and a margin around it (coarse faces
     # right next to the band leave the remesher slivers that cross), not on the whole part
     diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0)))
-    reach = REFINE_MARGIN * ((config or BlendConfig()).eps0 or EPS0_FRACTION * diag)
+    reach = REFINE_MARGIN * ((config or GeometryConfig()).eps0 or EPS0_FRACTION * diag)
     surface_o = Surface(v_o, f_o)
     near = lambda p: surface_o.distance(p) < reach  # noqa: E731
     refined = tuple(refine_mesh(*part, max_edge=edge, where=near) for part in parts)
@@ -810,7 +806,7 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     frame = UnitFrame.of(boolean.vertices)
     unit_boolean = replace(boolean, vertices=frame.to_unit(boolean.vertices))
     unit_reference = (frame.to_unit(np.asarray(reference[0], np.float64)), reference[1])
-    base = frame.config_to_unit(config or BlendConfig())
+    base = frame.config_to_unit(config or GeometryConfig())
     attempts = []
     checks = 0.0
     plain = None
@@ -914,7 +910,7 @@ class UnitFrame:
 
     _LENGTHS = ("eps0", "eps1", "target_edge")
 
-    def config_to_unit(self, config: BlendConfig) -> BlendConfig:
+    def config_to_unit(self, config: GeometryConfig) -> GeometryConfig:
         return replace(config, **{k: getattr(config, k) / self.scale for k in self._LENGTHS
                                   if getattr(config, k) is not None})
 
@@ -937,7 +933,7 @@ class UnitFrame:
         return replace(blend, vertices=v, regions=regions, frame=self)
 
 
-def retry_settings(config: BlendConfig, diagonal: float) -> list[dict]:
+def retry_settings(config: GeometryConfig, diagonal: float) -> list[dict]:
     """The settings :func:`fuse_geometry` optimises with in turn: as given, then safer ones (a finer
     grid and smaller steps; then a narrower band, smaller steps and more remeshing)."""
     eps1 = config.eps1 if config.eps1 is not None else EPS1_FRACTION * diagonal

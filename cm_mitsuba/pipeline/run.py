@@ -20,14 +20,14 @@ from ..geometry.boolean import orient_outward
 from ..mesh.checks import clean_mesh
 from ..errors import InvalidResult
 from ..edit.extract import extract_region
-from ..geometry.blend import BlendConfig, fuse_geometry
+from ..geometry.blend import fuse_geometry
 from ..geometry.outputs import rejection_message, save_geometry_outputs
 from ..io.files import load_object, protected, read_image, write_image, write_json, write_mesh
 from ..io.color import to_srgb
 from ..render.passes import camera_from_scene, mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr
 from ..texture.seam import delta_e_map
+from ..config import GeometryConfig, TextureConfig
 from ..spec import EditSpec
-from ..texture.harmonize import HarmonizationConfig
 from ..texture.fuse import fuse_texture
 from ..texture.regions import transfer_colors
 
@@ -114,8 +114,8 @@ FUSION_KEYS = ("geometry", "texture", "colors")
 class Plan:
     """What :func:`check_spec` made of a spec: every stage's settings, checked, and its backends."""
 
-    geometry: BlendConfig
-    texture: HarmonizationConfig
+    geometry: GeometryConfig
+    texture: TextureConfig
     editor: object
     lifter: object
     inputs: tuple[Path, ...]
@@ -132,7 +132,7 @@ def check_spec(spec: EditSpec, out: str | Path | None = None, fast: bool = False
     the problem and the fix; costs no rendering, and no paid API call is made before it."""
     from ..edit.backends.procedural import PARAMETERS, edit_parameters
     from ..io.files import check_output_folder, existing_file, mesh_inputs, MESH_SUFFIXES
-    from ..spec import SpecError, typed_config
+    from ..spec import SpecError
 
     inputs: list[Path] = []
     if spec.scene:
@@ -152,20 +152,15 @@ def check_spec(spec: EditSpec, out: str | Path | None = None, fast: bool = False
         for key in ("image", "mesh"):
             if isinstance(backend.options.get(key), str):
                 inputs.append(Path(backend.options[key]))
-    allowed = set(FUSION_KEYS) | set(PARAMETERS)
-    unknown = sorted(set(spec.fusion) - allowed)
+    unknown = sorted(set(spec.fusion.procedural) - set(PARAMETERS))
     if unknown:
-        raise SpecError(f"unknown fusion option(s) {unknown}; allowed: {', '.join(sorted(allowed))}")
-    if spec.fusion.get("colors", "generated") not in ("generated", "image"):
-        raise SpecError(f"fusion.colors must be 'generated' or 'image', got {spec.fusion['colors']!r}")
+        raise SpecError(f"unknown fusion option(s) {unknown}; allowed: {', '.join(sorted({*FUSION_KEYS, *PARAMETERS}))}")
     if "procedural" in (spec.editor.name, spec.lifter.name):
         edit_parameters(spec)
-    geometry = typed_config(BlendConfig, {**(_FAST_GEOMETRY if fast else {}), **spec.fusion.get("geometry", {})},
-                            "fusion.geometry", skip=("progress", "seed"))
-    texture = typed_config(HarmonizationConfig, {**(_FAST_TEXTURE if fast else {}), **spec.fusion.get("texture", {})},
-                           "fusion.texture", skip=("progress", "seed"))
-    geometry = replace(geometry, progress=progress, seed=spec.seed)
-    texture = replace(texture, progress=progress, seed=spec.seed)
+    fusion = spec.fusion.with_defaults("geometry", _FAST_GEOMETRY).with_defaults("texture", _FAST_TEXTURE) \
+        if fast else spec.fusion    # --fast lowers the settings the spec leaves at their defaults
+    geometry = replace(fusion.geometry, progress=progress, seed=spec.seed)
+    texture = replace(fusion.texture, progress=progress, seed=spec.seed)
     if out is not None:
         check_output_folder(out, inputs, OUTPUTS)
     return Plan(geometry, texture, editor, lifter, tuple(inputs))
@@ -287,7 +282,7 @@ def _run(spec: EditSpec, plan: Plan, out: Path, fast: bool, result: EditResult, 
     colors = objects.TexturedMesh(aligned, f_e, vertex_colors=colors_e)
     tex_cfg = plan.texture
     # fusion.colors = "image": the new region's colours from the edited image, projected through the camera
-    projection = (edited, view) if spec.fusion.get("colors", "generated") == "image" else None
+    projection = (edited, view) if spec.fusion.colors == "image" else None
     fused, texture_report = fuse_texture(blend.vertices, blend.faces, original, colors, out, tex_cfg,
                                          texture_size=512 if fast else 1024, seed=spec.seed,
                                          image_projection=projection)

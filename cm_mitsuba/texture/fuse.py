@@ -16,7 +16,8 @@ from .bake import bake_new_region, export_glb, load_glb_back
 from ..io.files import write_image, write_json
 from ..mesh.core import face_normals, sample_surface, within
 from ..mesh.objects import TexturedMesh
-from .harmonize import HarmonizationConfig, harmonize_texture
+from ..config import TextureConfig
+from .harmonize import harmonize_texture
 from .metrics import texture_report
 from .regions import closest_surface_points, project_reference_image, texture_regions, transfer_colors
 from .seam import closeup_views
@@ -32,7 +33,7 @@ def _faded(kept: np.ndarray, generated: np.ndarray, off: np.ndarray) -> np.ndarr
 
 
 def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: TexturedMesh,
-                 reference: TexturedMesh, out: str | Path, config: HarmonizationConfig | None = None,
+                 reference: TexturedMesh, out: str | Path, config: TextureConfig | None = None,
                  texture_size: int = 1024, samples: int = 16000, seed: int = 0,
                  blend: float = 0.01, on_original: float = 0.002, image_projection: tuple | None = None,
                  palette: float | None = 0.3, image_views: int = 6,
@@ -106,7 +107,7 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     new_colors = initial(new_points, freedom)
     pr_colors = transfer_colors(pr_points, original, pbr=True)
     seconds = {"transfer": lap()}
-    cfg = config or HarmonizationConfig()
+    cfg = config or TextureConfig()
     image = None
     if cfg.theta_image > 0:
         # the rendered passes around the seam, Γ-blended (texture_targets); views other than the

@@ -40,7 +40,7 @@ Design choices (the paper leaves them open):
   at a pixel is the colour at its first hit, so this is the render's loss, differentiated
   exactly, without a visibility term (the geometry is fixed here).
 
-Defaults (:class:`HarmonizationConfig`), tuned on the built-in striped case
+Defaults (:class:`TextureConfig`), tuned on the built-in striped case
 (:func:`cm_mitsuba.texture.metrics.striped_fusion_case`): sigma = 0.1 in
 Lab/100 (10 Delta-E), gamma = 2 x RMS of the initial gradients (so stripe edges
 do not saturate the sigmoid), delta = 0.1 x box diagonal, h = mean sample
@@ -59,6 +59,7 @@ import mitsuba as mi
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from ..config import TextureConfig
 from ..errors import BadInput, ctrl_c_stops
 from ..fields.colorfield import GridField, HashGridField
 
@@ -190,78 +191,6 @@ def _check_array(name: str, a, columns: int | None) -> np.ndarray:
 
 # ---------------------------------------------------------------------- driver
 
-@dataclass(frozen=True)
-class HarmonizationConfig:
-    """Settings of :func:`harmonize_texture`; lengths are relative to the new region's box diagonal.
-
-    ================ ==========================================================
-    iterations       Adam steps (default 2000).
-    batch            New samples per step: KDE queries/references and L_grad points (512).
-    pr_batch         Preserved colours per step for rho_pr (512).
-    boundary_batch   Seam-band samples per step for L_boundary (512).
-    w_distribution   Weight of L_distribution (1; 0 disables).
-    theta_grad       theta_1, weight of L_grad (0 disables).
-    theta_boundary   theta_2, weight of L_boundary (0 disables).
-    theta_image      Weight of L_image, the rendered passes against their Γ-blended
-                     targets (:mod:`cm_mitsuba.texture.targets`; 0 or no targets disables;
-                     20 measured best of 0, 20 and 100, ``docs/texture_seam.md``).
-    image_batch      Target pixels per step for L_image (1024).
-    sigma            KDE bandwidth in loss-space units (Lab/100 or RGB).
-    space            ``"lab"`` (CIELAB / 100) or ``"rgb"`` for L_distribution.
-    kde_queries      ``"both"``: compare the densities at new and preserved colours;
-                     ``"new"``: at the new colours only (the paper's literal form).
-    gamma_scale      gamma = gamma_scale x RMS of the initial numerical gradients.
-    delta_rel        Boundary width delta = delta_rel x box diagonal.
-    h_rel            Finite-difference step h = h_rel x mean sample spacing.
-    field            ``"grid"`` (multi-level dense grid) or ``"hashgrid"`` (hash grid + MLP).
-    lr               Adam learning rate of the residual field.
-    seed             Seeds mini-batches and the network initialisation.
-    progress         Show a tqdm progress bar.
-    log_every        Record the losses every this many steps.
-    ================ ==========================================================
-    """
-
-    iterations: int = 2000
-    batch: int = 512
-    pr_batch: int = 512
-    boundary_batch: int = 512
-    w_distribution: float = 1.0
-    theta_grad: float = 80.0
-    theta_boundary: float = 100.0
-    theta_image: float = 20.0
-    image_batch: int = 1024
-    sigma: float = 0.1
-    space: str = "lab"
-    kde_queries: str = "both"
-    gamma_scale: float = 2.0
-    delta_rel: float = 0.1
-    h_rel: float = 1.0
-    field: str = "grid"
-    lr: float = 1e-2
-    seed: int = 0
-    progress: bool = False
-    log_every: int = 50
-
-    def __post_init__(self):
-        for name in ("iterations", "batch", "pr_batch", "boundary_batch", "image_batch", "log_every"):
-            if int(getattr(self, name)) < 1:
-                raise TextureInputError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("w_distribution", "theta_grad", "theta_boundary", "theta_image"):
-            if not getattr(self, name) >= 0:
-                raise TextureInputError(f"{name} must be >= 0 (0 disables the term), got {getattr(self, name)}")
-        if self.w_distribution == self.theta_grad == self.theta_boundary == self.theta_image == 0:
-            raise TextureInputError("all loss weights are 0; enable at least one of the terms")
-        for name in ("sigma", "gamma_scale", "delta_rel", "h_rel", "lr"):
-            if not getattr(self, name) > 0:
-                raise TextureInputError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.space not in ("lab", "rgb"):
-            raise TextureInputError(f"space must be 'lab' or 'rgb', got {self.space!r}")
-        if self.kde_queries not in ("both", "new"):
-            raise TextureInputError(f"kde_queries must be 'both' or 'new', got {self.kde_queries!r}")
-        if self.field not in ("grid", "hashgrid"):
-            raise TextureInputError(f"field must be 'grid' or 'hashgrid', got {self.field!r}")
-
-
 @dataclass
 class HarmonizationResult:
     """Output of :func:`harmonize_texture`."""
@@ -271,7 +200,7 @@ class HarmonizationResult:
     residual: GridField | HashGridField
     history: dict[str, list[float]]
     seconds: float
-    config: HarmonizationConfig
+    config: TextureConfig
     interrupted: bool = False       # stopped by Ctrl-C before the last iteration
     _base: tuple = field(repr=False, default=())
 
@@ -321,39 +250,13 @@ def _indices(a: np.ndarray) -> mi.UInt32:
     return mi.UInt32(np.ascontiguousarray(a, np.uint32))
 
 
-def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=None,
-                      config: HarmonizationConfig | None = None, freedom=None, image=None,
-                      **overrides) -> HarmonizationResult:
-    """Harmonise the colours of a new region against a preserved region.
-
-    ============ ==============================================================
-    new_points   (N, 3) samples on M_t^new.
-    new_colors   (N, C) their initial colours in [0, 1] (C >= 3, sRGB first).
-    pr_points    (M, 3) samples on M_t^pr.
-    pr_colors    (M, C) their colours (fixed).
-    new_normals  optional (N, 3) surface normals (tangent finite differences).
-    config       :class:`HarmonizationConfig`; keyword ``overrides`` replace fields.
-    freedom      optional (N,) weights in [0, 1] of the residual per sample: a new
-                 sample's colour is C_init + freedom x R. 0 keeps a sample's initial
-                 colour (new surface that still lies on M_o keeps M_o's texture);
-                 default 1 everywhere.
-    image        optional ``(points, colors, freedom, targets)``: (P, 3) pixels' first
-                 hits on new surface, their initial colours and freedom as above,
-                 and the Γ-blended target passes there (P, C) (L_image;
-                 :func:`cm_mitsuba.texture.targets.albedo_targets`).
-    ============ ==============================================================
-    """
-    cfg = config or HarmonizationConfig()
-    if overrides:
-        unknown = set(overrides) - {f.name for f in fields(HarmonizationConfig)}
-        if unknown:
-            raise TextureInputError(f"unknown setting(s) {sorted(unknown)}; see HarmonizationConfig")
-        cfg = HarmonizationConfig(**{**cfg.__dict__, **overrides})
+def _checked_inputs(new_points, new_colors, pr_points, pr_colors, new_normals, freedom, image, cfg: TextureConfig):
+    """:func:`harmonize_texture`'s arrays, each checked (one :class:`TextureInputError` naming the
+    problem): ``(p_new, c_new, p_pr, c_pr, freedom, normals or None, image arrays or None)``."""
     p_new = _check_array("new_points", new_points, 3)
     c_new = _check_array("new_colors", new_colors, None)
     p_pr = _check_array("pr_points", pr_points, 3)
     c_pr = _check_array("pr_colors", pr_colors, c_new.shape[1])
-    pr_out = np.array(pr_colors, copy=True)
     if len(c_new) != len(p_new) or len(c_pr) != len(p_pr):
         raise TextureInputError(f"points and colours differ in length: new {len(p_new)} vs {len(c_new)}, "
                                 f"preserved {len(p_pr)} vs {len(c_pr)}")
@@ -375,6 +278,40 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
     if cfg.w_distribution == cfg.theta_grad == cfg.theta_boundary == 0 and image_arrays is None:
         raise TextureInputError("the only loss term enabled is L_image and no image targets were given; "
                                 "pass image=... or enable another term")
+    return p_new, c_new, p_pr, c_pr, free, normals, image_arrays
+
+
+def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=None,
+                      config: TextureConfig | None = None, freedom=None, image=None,
+                      **overrides) -> HarmonizationResult:
+    """Harmonise the colours of a new region against a preserved region.
+
+    ============ ==============================================================
+    new_points   (N, 3) samples on M_t^new.
+    new_colors   (N, C) their initial colours in [0, 1] (C >= 3, sRGB first).
+    pr_points    (M, 3) samples on M_t^pr.
+    pr_colors    (M, C) their colours (fixed).
+    new_normals  optional (N, 3) surface normals (tangent finite differences).
+    config       :class:`TextureConfig`; keyword ``overrides`` replace fields.
+    freedom      optional (N,) weights in [0, 1] of the residual per sample: a new
+                 sample's colour is C_init + freedom x R. 0 keeps a sample's initial
+                 colour (new surface that still lies on M_o keeps M_o's texture);
+                 default 1 everywhere.
+    image        optional ``(points, colors, freedom, targets)``: (P, 3) pixels' first
+                 hits on new surface, their initial colours and freedom as above,
+                 and the Γ-blended target passes there (P, C) (L_image;
+                 :func:`cm_mitsuba.texture.targets.albedo_targets`).
+    ============ ==============================================================
+    """
+    cfg = config or TextureConfig()
+    if overrides:
+        unknown = set(overrides) - {f.name for f in fields(TextureConfig)}
+        if unknown:
+            raise TextureInputError(f"unknown setting(s) {sorted(unknown)}; see TextureConfig")
+        cfg = TextureConfig(**{**cfg.__dict__, **overrides})
+    p_new, c_new, p_pr, c_pr, free, normals, image_arrays = _checked_inputs(
+        new_points, new_colors, pr_points, pr_colors, new_normals, freedom, image, cfg)
+    pr_out = np.array(pr_colors, copy=True)
     start = time.perf_counter()
     n, channels = c_new.shape
 

@@ -150,7 +150,7 @@ def edit_parameters(spec: EditSpec, own: dict | None = None) -> dict:
     """The procedural edit's parameters: ``spec.fusion`` keys of :data:`PARAMETERS`, then the
     options of ``spec.editor`` / ``spec.lifter`` where they name ``'procedural'``, then ``own``;
     two sources giving one key different values is a :class:`SpecError`."""
-    merged: dict = {k: v for k, v in spec.fusion.items() if k in PARAMETERS}
+    merged: dict = {k: v for k, v in spec.fusion.procedural.items() if k in PARAMETERS}
     sources = [b.options for b in (spec.editor, spec.lifter) if b.name == "procedural"] + [own or {}]
     for options in sources:
         for key, value in check_options("procedural", options, PARAMETERS).items():
@@ -314,7 +314,7 @@ def _smooth_cut(values: np.ndarray, cutter: np.ndarray, k: float) -> np.ndarray:
     return -P.smooth_union(-values, cutter, k)
 
 
-def _grid(v, f, pad: float, resolution: int, blend: float) -> P.GridSDF:
+def _grid(v, f, pad: float, resolution: int, blend: float) -> P.DistanceGrid:
     return P.body_grid_sdf(v, f, v.min(0) - pad, v.max(0) + pad, resolution, blend)
 
 
@@ -361,7 +361,7 @@ def _render_in_scene(spec: EditSpec, reference: TexturedMesh, spp: int) -> np.nd
         return render_scene(load_scene(path, spec.scene_params), spp)
 
 
-def _edit(original, region, reference_sdf: P.GridSDF, operation: Operation, at: P.SurfacePoint, part: P.Primitive,
+def _edit(original, region, reference_sdf: P.DistanceGrid, operation: Operation, at: P.SurfacePoint, part: P.Primitive,
           blend: float) -> P.ProceduralEdit:
     reference = reference_sdf.extract()
     reach = float(np.linalg.norm(region[0] - at.point, axis=1).max())
@@ -380,9 +380,9 @@ def _insert(v, f, params, spec, diag):
     return [edit], None
 
 
-def _cut_step(v, f, body: P.GridSDF, cutter: P.Primitive, at, k: float) -> P.ProceduralEdit:
+def _cut_step(v, f, body: P.DistanceGrid, cutter: P.Primitive, at, k: float) -> P.ProceduralEdit:
     cut = _smooth_cut(body.values, cutter.signed_distance(body.points()).reshape(body.values.shape), k)
-    return _edit((v, f), cutter.mesh(64), P.GridSDF(cut, body.origin, body.spacing, body.band), Operation.DELETE,
+    return _edit((v, f), cutter.mesh(64), P.DistanceGrid(cut, body.origin, body.spacing, body.band), Operation.DELETE,
                  at, cutter, k)
 
 
@@ -439,9 +439,9 @@ def _drag(v, f, params, spec, diag):
         # The part, carried rigidly: x -> rot (x - source.origin) + target.origin.
         back = (points - target.origin) @ rot + source.origin
         part = np.maximum(field.sample(back), source.signed_distance(back)).reshape(field.values.shape)
-        part_sdf = P.GridSDF(part, field.origin, field.spacing, field.band)
+        part_sdf = P.DistanceGrid(part, field.origin, field.spacing, field.band)
         moved = P.Primitive("cylinder", target.origin, rot @ source.rotation, source.height, source.radius, 0.0)
-        union = P.GridSDF(P.smooth_union(cut.reference_sdf.values, part, k), field.origin, field.spacing, field.band)
+        union = P.DistanceGrid(P.smooth_union(cut.reference_sdf.values, part, k), field.origin, field.spacing, field.band)
         seam = P.SurfacePoint(target.origin, target.rotation[:, 2])
         steps += [cut, _edit(cut.reference, part_sdf.extract(), union, Operation.INSERT, seam, moved, k)]
         carried.append((part_sdf, cut.reference_sdf, source.origin, target.origin, rot))

@@ -23,7 +23,7 @@ from cm_mitsuba.fidelity.cases import QUICK, suite_cases
 from cm_mitsuba.fidelity.report import value
 from cm_mitsuba.io.files import load_glb_parts, load_mesh, load_object, write_json, write_mesh
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -18,25 +18,19 @@ import pytest
 import trimesh
 
 import cm_mitsuba.geometry.boolean as boolean_module
-from cm_mitsuba.geometry.blend import BlendConfig
+from cm_mitsuba.config import GeometryConfig
 from cm_mitsuba.geometry.boolean import boolean_merge, new_defects, orient_outward
 from cm_mitsuba.mesh.checks import MeshDefectError, clean_mesh, mesh_defects
 from cm_mitsuba.mesh.core import signed_volume
 from cm_mitsuba.io.files import load_object
 from cm_mitsuba.mesh.core import verbatim_faces
+from meshes import ball, cylinder
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cylinder(radius, height, centre, sections=32):
-    c = trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
-    c.apply_translation(centre)
-    return np.array(c.vertices), np.array(c.faces)
+ROOT = Path(__file__).resolve().parents[2]
 
 
-def _ball(radius, centre, subdivisions=2):
-    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
-    return np.array(s.vertices) + centre, np.array(s.faces)
+
+
 
 
 def _far_from(v, f, surface, rings=1.0):
@@ -77,7 +71,7 @@ def test_flat_cube_keeps_every_untouched_face(cube, library, monkeypatch):
     if library == "re-tessellating":
         _retessellating(monkeypatch)
     v, f = cube
-    region = _cylinder(0.2, 1.0, [0.1, 1.0, 0.05])
+    region = cylinder(0.2, 1.0, [0.1, 1.0, 0.05])
     r = boolean_merge((v, f), region, "union")
     assert mesh_defects(r.vertices, r.faces) == []
     match = verbatim_faces(r.vertices, r.faces, v, f)[0]
@@ -90,10 +84,10 @@ def test_flat_cube_keeps_every_untouched_face(cube, library, monkeypatch):
 def test_difference_and_replace_keep_untouched_faces(cube, monkeypatch):
     _retessellating(monkeypatch)
     v, f = cube
-    cut = _ball(0.3, [1.0, 1.0, 1.0])
+    cut = ball(0.3, [1.0, 1.0, 1.0])
     for region, operation, surfaces in ((cut, "difference", [cut]),
-                                        ((cut, _ball(0.25, [0.9, 0.9, 0.9])), "replace",
-                                         [cut, _ball(0.25, [0.9, 0.9, 0.9])])):
+                                        ((cut, ball(0.25, [0.9, 0.9, 0.9])), "replace",
+                                         [cut, ball(0.25, [0.9, 0.9, 0.9])])):
         r = boolean_merge((v, f), region, operation)
         assert mesh_defects(r.vertices, r.faces) == []
         match = verbatim_faces(r.vertices, r.faces, v, f)[0]
@@ -108,7 +102,7 @@ def test_shared_mesh_keeps_untouched_faces(shared_meshes, monkeypatch):
     bob = trimesh.load(shared_meshes / "bob" / "bob_tri.obj", process=False, force="mesh")
     v, f = clean_mesh(np.array(bob.vertices), np.array(bob.faces))
     top = v[np.argmax(v[:, 1])]
-    region = _ball(0.08, top)
+    region = ball(0.08, top)
     r = boolean_merge((v, f), region, "union")
     assert mesh_defects(r.vertices, r.faces) == []
     match = verbatim_faces(r.vertices, r.faces, v, f)[0]
@@ -122,7 +116,7 @@ def test_shared_mesh_keeps_untouched_faces(shared_meshes, monkeypatch):
 
 def test_inverted_and_inconsistent_region_is_reoriented(cube):
     v, f = cube
-    rv, rf = _cylinder(0.2, 1.0, [0.1, 1.0, 0.05])
+    rv, rf = cylinder(0.2, 1.0, [0.1, 1.0, 0.05])
     expected = boolean_merge((v, f), (rv, rf), "union")
     inverted = boolean_merge((v, f), (rv, rf[:, ::-1]), "union")
     mixed_f = rf.copy()
@@ -150,7 +144,7 @@ def _with_far_defect(v, f, kind):
 @pytest.mark.parametrize("kind", ["self-intersection", "hole"])
 def test_defects_far_from_the_edit_are_kept_and_reported(cube, kind):
     v, f = _with_far_defect(*cube, kind)
-    region = _cylinder(0.2, 1.0, [0.1, 1.0, 0.05])
+    region = cylinder(0.2, 1.0, [0.1, 1.0, 0.05])
     r = boolean_merge((v, f), region, "union")
     assert any("far from the edit" in note for note in r.notes)
     assert new_defects(r.vertices, r.faces, v, f) == []        # nothing new is broken
@@ -168,7 +162,7 @@ def test_defects_far_from_the_edit_are_kept_and_reported(cube, kind):
 def test_defects_inside_the_edit_region_are_refused_with_where(cube, kind, message):
     v, f = _with_far_defect(*cube, kind)
     # the same defect, now under the edit
-    region = _cylinder(0.2, 1.0, [0.0, -1.0, 0.0]) if kind == "hole" else _cylinder(0.3, 1.0, [0.3, -1.0, 0.0])
+    region = cylinder(0.2, 1.0, [0.0, -1.0, 0.0]) if kind == "hole" else cylinder(0.3, 1.0, [0.3, -1.0, 0.0])
     with pytest.raises(MeshDefectError, match="original cannot enter a Boolean: " + message):
         boolean_merge((v, f), region, "union")
 
@@ -214,7 +208,7 @@ def test_core_geometry_tests_pass_with_the_other_manifold3d(tmp_path):
     assert probe.stdout.split()[-1] == OTHER_MANIFOLD.split("==")[-1]
     run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                           "-m", "not slow and not guard", "-k", "not (test_pipeline_preserves or test_the_demo_bake)",
-                          str(ROOT / "tests" / "test_preservation.py"), str(ROOT / "tests" / "test_boolean.py")],
+                          str(ROOT / "tests" / "geometry" / "test_preservation.py"), str(ROOT / "tests" / "geometry" / "test_boolean.py")],
                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
     assert " passed" in run.stdout and " failed" not in run.stdout
@@ -357,9 +351,9 @@ def test_blend_worse_than_the_boolean_is_refused(monkeypatch):
 
     monkeypatch.setattr(geometry_blend, "seam_figures", figures)
     boolean, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
-                                                  BlendConfig(iterations=20, progress=False))
+                                                  GeometryConfig(iterations=20, progress=False))
     # every setting tried, each as its warm start bound as it is and as optimised
-    assert len(blend.attempts) == 2 * len(geometry_blend.retry_settings(BlendConfig(), 1.0))
+    assert len(blend.attempts) == 2 * len(geometry_blend.retry_settings(GeometryConfig(), 1.0))
     assert blend.attempts[0]["settings"] == {"iterations": 0} and not any(a["kept"] for a in blend.attempts)
     assert all("worse than the plain Boolean on band_normal_p95" in a["defects"][0] for a in blend.attempts)
     assert blend.rejected and np.array_equal(blend.vertices, boolean.vertices)          # the Boolean is the output
@@ -383,7 +377,7 @@ def test_a_blend_that_gave_the_seam_back_tries_safer_settings(monkeypatch):
 
     monkeypatch.setattr(geometry_blend, "blend_geometry", first_refrozen)
     _, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
-                                            BlendConfig(iterations=20, progress=False))
+                                            GeometryConfig(iterations=20, progress=False))
     assert len(blend.attempts) >= 3 and blend.attempts[0]["refrozen"] == blend.attempts[1]["refrozen"] == 100
     assert sum(a["kept"] for a in blend.attempts) == 1
     assert not blend.rejected
@@ -407,7 +401,7 @@ def test_an_optimisation_that_made_the_band_worse_keeps_the_warm_start(monkeypat
 
     monkeypatch.setattr(geometry_blend, "blend_geometry", drifting)
     _, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
-                                            BlendConfig(iterations=20, progress=False))
+                                            GeometryConfig(iterations=20, progress=False))
     assert blend.attempts[0]["settings"] == {"iterations": 0} and blend.attempts[0]["kept"]
     assert not blend.rejected and np.allclose(blend.frame.to_unit(blend.vertices), warm[0], atol=1e-9)
 

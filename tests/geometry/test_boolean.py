@@ -8,6 +8,7 @@ import trimesh
 from cm_mitsuba.geometry.boolean import CREATED, CUT, ORIGINAL, REGION, BooleanMergeError, boolean_merge
 from cm_mitsuba.mesh.checks import MeshDefectError, clean_mesh, mesh_defects, self_intersecting_face_pairs
 from cm_mitsuba.mesh.core import signed_volume
+from meshes import ball, box
 
 CYL_RADIUS, CYL_SECTIONS = 0.3, 32
 
@@ -28,14 +29,8 @@ def cylinder():
     return np.array(c.vertices), np.array(c.faces)
 
 
-def _box(extents, center):
-    b = trimesh.creation.box(extents=extents)
-    return np.array(b.vertices) + center, np.array(b.faces)
 
 
-def _ball(radius, center, subdivisions=2):
-    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
-    return np.array(s.vertices) + center, np.array(s.faces)
 
 
 def _assert_preserved_exactly(result, source_vertices, source):
@@ -77,8 +72,8 @@ def test_union_sphere_cylinder(sphere, cylinder):
 
 
 def test_difference_box_corner(sphere):
-    box = _box([1.0, 1.0, 1.0], [0.8, 0.8, 0.8])         # covers [0.3, 1.3]^3
-    r = boolean_merge(sphere, box, "difference")
+    cube = box([1.0, 1.0, 1.0], [0.8, 0.8, 0.8])         # covers [0.3, 1.3]^3
+    r = boolean_merge(sphere, cube, "difference")
     assert mesh_defects(r.vertices, r.faces) == []
     assert 0 < signed_volume(r.vertices, r.faces) < signed_volume(*sphere)
     p = r.seam_points
@@ -101,8 +96,8 @@ def test_difference_cylinder_hole(sphere, cylinder):
 
 
 def test_replace_cut_then_new_part(sphere):
-    cut = _box([1.0, 1.0, 1.0], [0.8, 0.8, 0.8])
-    new = _ball(0.4, [0.55, 0.55, 0.55])
+    cut = box([1.0, 1.0, 1.0], [0.8, 0.8, 0.8])
+    new = ball(0.4, [0.55, 0.55, 0.55])
     r = boolean_merge(sphere, (cut, new), "replace")
     assert r.operation == "replace"
     assert mesh_defects(r.vertices, r.faces) == []
@@ -113,7 +108,7 @@ def test_replace_cut_then_new_part(sphere):
     with pytest.raises(TypeError, match=r"region=\(cut, new\)"):
         boolean_merge(sphere, cut, "replace")
     with pytest.raises(BooleanMergeError, match="new part does not touch"):
-        boolean_merge(sphere, (cut, _ball(0.2, [0.7, 0.7, 0.7])), "replace")
+        boolean_merge(sphere, (cut, ball(0.2, [0.7, 0.7, 0.7])), "replace")
 
 
 # ----------------------------------------------------------------------------
@@ -131,7 +126,7 @@ def test_clean_mesh_welds_duplicates_and_drops_degenerate_faces(sphere):
     assert len(cv) == len(v) and len(cf) == len(f)
     assert np.array_equal(cv, v) and np.array_equal(cf, f)
 
-    r = boolean_merge((v2, f2), _ball(0.3, [0.0, 0.0, 1.0]), "union")
+    r = boolean_merge((v2, f2), ball(0.3, [0.0, 0.0, 1.0]), "union")
     assert mesh_defects(r.vertices, r.faces) == []
     _assert_preserved_exactly(r, v2, ORIGINAL)              # indices refer to the caller's arrays
 
@@ -145,7 +140,7 @@ def test_clean_mesh_welds_duplicates_and_drops_degenerate_faces(sphere):
     ("nonmanifold", r"non-manifold edges"),
 ])
 def test_bad_original_is_refused_with_named_defect(mesh, message, cylinder):
-    v, f = _box([1, 1, 1], [0, 0, 0])
+    v, f = box([1, 1, 1], [0, 0, 0])
     if mesh == "open_box":
         f = f[1:]
     elif mesh == "nan":
@@ -156,11 +151,11 @@ def test_bad_original_is_refused_with_named_defect(mesh, message, cylinder):
     elif mesh == "inverted":
         f = f[:, ::-1]
     elif mesh == "self_intersecting":
-        v2, f2 = _box([1, 1, 1], [0.5, 0.3, 0.2])
+        v2, f2 = box([1, 1, 1], [0.5, 0.3, 0.2])
         v, f = np.vstack([v, v2]), np.vstack([f, f2 + len(v)])
     elif mesh == "nonmanifold":
         # Three fins on one edge: two boxes glued along an edge share it four times.
-        v2, f2 = _box([1, 1, 1], [1, 1, 0])
+        v2, f2 = box([1, 1, 1], [1, 1, 0])
         v, f = clean_mesh(np.vstack([v, v2]), np.vstack([f, f2 + len(v)]))
     with pytest.raises(MeshDefectError, match=message) as err:
         boolean_merge((v, f), cylinder, "union")
@@ -168,7 +163,7 @@ def test_bad_original_is_refused_with_named_defect(mesh, message, cylinder):
 
 
 def test_self_intersection_check_finds_overlapping_shells_only():
-    a, b = _ball(1.0, [0, 0, 0], 3), _ball(1.0, [1.0, 0, 0], 3)
+    a, b = ball(1.0, [0, 0, 0], 3), ball(1.0, [1.0, 0, 0], 3)
     v, f = np.vstack([a[0], b[0]]), np.vstack([a[1], b[1] + len(a[0])])
     pairs = self_intersecting_face_pairs(v, f)
     assert len(pairs) > 0
@@ -177,13 +172,13 @@ def test_self_intersection_check_finds_overlapping_shells_only():
 
 
 @pytest.mark.parametrize("region, operation, message", [
-    (_ball(0.2, [3, 0, 0]), "union", "does not touch the original"),
-    (_ball(0.2, [0, 0, 0]), "union", "lies entirely inside the original"),
-    (_ball(3.0, [0, 0, 0]), "union", "encloses the whole original"),
-    (_ball(0.2, [3, 0, 0]), "difference", "difference equals the input"),
-    (_ball(0.2, [0, 0, 0]), "difference", "internal cavity"),
-    (_ball(3.0, [0, 0, 0]), "difference", "difference is empty"),
-    (_ball(0.2, [0, 0, 1]), "intersect", "operation 'intersect' is not one of insert, delete, replace, drag"),
+    (ball(0.2, [3, 0, 0]), "union", "does not touch the original"),
+    (ball(0.2, [0, 0, 0]), "union", "lies entirely inside the original"),
+    (ball(3.0, [0, 0, 0]), "union", "encloses the whole original"),
+    (ball(0.2, [3, 0, 0]), "difference", "difference equals the input"),
+    (ball(0.2, [0, 0, 0]), "difference", "internal cavity"),
+    (ball(3.0, [0, 0, 0]), "difference", "difference is empty"),
+    (ball(0.2, [0, 0, 1]), "intersect", "operation 'intersect' is not one of insert, delete, replace, drag"),
 ])
 def test_ill_posed_boolean_is_refused(sphere, region, operation, message):
     with pytest.raises(BooleanMergeError, match=message):
@@ -199,7 +194,7 @@ def test_spot_union_small_sphere(shared_meshes):
     v, f = np.array(spot.vertices), np.array(spot.faces)
     assert len(np.unique(v, axis=0)) < len(v)                 # texture seams split vertices
     centre, radius = v[100], 0.08
-    r = boolean_merge((v, f), _ball(radius, centre), "union")
+    r = boolean_merge((v, f), ball(radius, centre), "union")
     assert mesh_defects(r.vertices, r.faces) == []
     dist = np.linalg.norm(r.seam_points - centre, axis=1)     # on the ball's faces (sag < 3%)
     assert np.all((dist <= radius + 1e-9) & (dist > 0.97 * radius))
@@ -213,4 +208,4 @@ def test_open_demosthenes_gets_clear_error(shared_meshes):
     bust = trimesh.load(shared_meshes / "od_demosthenes" / "demosthenes-low-res.obj",
                         process=False, force="mesh")
     with pytest.raises(MeshDefectError, match=r"original cannot enter a Boolean: open boundary: \d+"):
-        boolean_merge(bust, _ball(0.1, np.array(bust.vertices[0])), "union")
+        boolean_merge(bust, ball(0.1, np.array(bust.vertices[0])), "union")

@@ -15,7 +15,7 @@ from cm_mitsuba.io.files import InputError
 from cm_mitsuba.pipeline.run import run_edit
 from cm_mitsuba.spec import Backend, Camera, EditSpec, SpecError
 
-SCENES = Path(__file__).resolve().parents[1] / "scenes"
+SCENES = Path(__file__).resolve().parents[2] / "scenes"
 FAST = dict(fast=True, progress=False)
 
 

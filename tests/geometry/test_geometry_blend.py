@@ -8,7 +8,8 @@ from cm_mitsuba.geometry import blend as geometry_blend
 from cm_mitsuba.edit import shapes as procedural
 from cm_mitsuba.geometry.boolean import BooleanMergeError
 from cm_mitsuba.mesh.checks import MeshDefectError
-from cm_mitsuba.geometry.blend import BlendConfig, fuse_geometry
+from cm_mitsuba.config import GeometryConfig
+from cm_mitsuba.geometry.blend import fuse_geometry
 from cm_mitsuba.geometry.outputs import geometry_report, save_geometry_outputs
 from cm_mitsuba.geometry.metrics import identical_vertex_mask
 
@@ -20,7 +21,7 @@ ITERATIONS = 400
 def _run(case: str, iterations: int = ITERATIONS):
     edit = procedural.builtin_case(case)
     boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, edit.operation,
-                                   BlendConfig(iterations=iterations, progress=False))
+                                   GeometryConfig(iterations=iterations, progress=False))
     return edit, boolean, blend, geometry_report(boolean, blend, edit.reference, edit.original)
 
 
@@ -128,7 +129,7 @@ def test_interrupt_keeps_the_best_mesh(monkeypatch):
 
     monkeypatch.setattr(geometry_blend, "_progress", lambda cfg: Bar())
     boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, "union",
-                                   BlendConfig(iterations=200, bind_every=10, image_size=48, grid_resolution=40))
+                                   GeometryConfig(iterations=200, bind_every=10, image_size=48, grid_resolution=40))
     # the 25th iteration finished, then Ctrl-C: no further tries; the best band so far is kept
     assert blend.interrupted and blend.attempts[-1]["iterations"] == 25
     assert sum(a["kept"] for a in blend.attempts) == 1
@@ -141,29 +142,29 @@ def test_bad_input_gets_one_clear_error():
     v, f = edit.original
     far = (edit.region[0] + 10.0, edit.region[1])
     with pytest.raises(BooleanMergeError, match="(?i)intersect|touch"):
-        fuse_geometry(edit.original, far, edit.reference, "union", BlendConfig(iterations=0))
+        fuse_geometry(edit.original, far, edit.reference, "union", GeometryConfig(iterations=0))
     bad = v.copy()
     bad[0, 0] = np.nan
     with pytest.raises(MeshDefectError, match="(?i)nan"):
-        fuse_geometry((bad, f), edit.region, edit.reference, "union", BlendConfig(iterations=0))
+        fuse_geometry((bad, f), edit.region, edit.reference, "union", GeometryConfig(iterations=0))
     with pytest.raises(MeshDefectError, match="(?i)empty"):
         fuse_geometry((np.zeros((0, 3)), np.zeros((0, 3), int)), edit.region, edit.reference, "union",
-                      BlendConfig(iterations=0))
+                      GeometryConfig(iterations=0))
     with pytest.raises(BooleanMergeError, match="(?i)operation"):
-        fuse_geometry(edit.original, edit.region, edit.reference, "subtract", BlendConfig(iterations=0))
+        fuse_geometry(edit.original, edit.region, edit.reference, "subtract", GeometryConfig(iterations=0))
     # a region that crosses itself is refused by name, before it is refined (refinement keeps the
     # shape, so the small unrefined mesh is what gets the self-intersection test)
     rv, rf = edit.region
     twice = (np.vstack([rv, rv + 0.3 * (rv.max(0) - rv.min(0))]), np.vstack([rf, rf + len(rv)]))
     with pytest.raises(MeshDefectError, match=r"region cannot enter a Boolean: self-intersection: \d+ pairs"):
-        fuse_geometry(edit.original, twice, edit.reference, "union", BlendConfig(iterations=0))
+        fuse_geometry(edit.original, twice, edit.reference, "union", GeometryConfig(iterations=0))
 
 
 def test_inputs_are_not_modified():
     edit = procedural.builtin_case("sphere_cylinder_insert")
     copies = [a.copy() for a in (*edit.original, *edit.region, *edit.reference)]
     fuse_geometry(edit.original, edit.region, edit.reference, "union",
-                  BlendConfig(iterations=5, image_size=32, grid_resolution=32, progress=False))
+                  GeometryConfig(iterations=5, image_size=32, grid_resolution=32, progress=False))
     for a, b in zip((*edit.original, *edit.region, *edit.reference), copies):
         assert np.array_equal(a, b)
 
@@ -182,7 +183,7 @@ def test_real_meshes(shared_meshes, folder, name, direction):
     v, f = clean_mesh(mesh.vertices, mesh.faces)
     edit = procedural.insertion(v, f, "cylinder", size=0.12, seed=1, direction=direction)
     boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, "union",
-                                   BlendConfig(iterations=120, image_size=64, progress=False))
+                                   GeometryConfig(iterations=120, image_size=64, progress=False))
     _frozen_checks(edit, boolean, blend)
     report = geometry_report(boolean, blend, edit.reference, edit.original)["fused"]
     assert report["watertight"] and report["edge_manifold"] and report["self_intersecting_pairs"] == 0
@@ -275,7 +276,7 @@ def test_a_warm_start_whose_band_broke_is_bound_to_the_exact_field(monkeypatch):
     def fuse(**settings):
         calls.clear()
         return fuse_geometry(edit.original, edit.region, edit.reference, edit.operation,
-                             BlendConfig(iterations=0, progress=False, **settings))
+                             GeometryConfig(iterations=0, progress=False, **settings))
 
     boolean, blend = fuse()
     assert calls == [("SDFGrid", 4), ("MeshBlendField", 0)]

@@ -13,7 +13,8 @@ import colour
 import drjit as dr
 import mitsuba as mi
 
-from cm_mitsuba.texture.harmonize import (HarmonizationConfig, TextureInputError, boundary_weights, harmonize_texture,
+from cm_mitsuba.config import SpecError, TextureConfig
+from cm_mitsuba.texture.harmonize import (TextureInputError, boundary_weights, harmonize_texture,
                                 srgb_to_lab)
 from cm_mitsuba.texture.metrics import (detail_kept, distribution_distance, preserved_unchanged,
                                         striped_fusion_case, texture_report)
@@ -168,8 +169,8 @@ def test_bad_input_is_rejected(bad, match):
     (dict(iterations=0), "iterations"),
 ])
 def test_bad_config_is_rejected(setting, match):
-    with pytest.raises(TextureInputError, match=match):
-        HarmonizationConfig(**setting)
+    with pytest.raises(SpecError, match=match):
+        TextureConfig(**setting)
 
 
 def test_unknown_override_is_rejected(case):
