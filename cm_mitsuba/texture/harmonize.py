@@ -281,6 +281,36 @@ def _checked_inputs(new_points, new_colors, pr_points, pr_colors, new_normals, f
     return p_new, c_new, p_pr, c_pr, free, normals, image_arrays
 
 
+def _frozen_gradients(p_new: np.ndarray, c_new: np.ndarray, normals: np.ndarray | None, h: float, spacing: float,
+                      tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """The tangent frames (N, K, 3) of the new samples and the central differences (N, K, C) of
+    their initial colours C_new^ori along them, step ``h``: L_grad's frozen reference."""
+    n, channels = c_new.shape
+    frames = tangent_frames(normals, n)
+    k_dirs = frames.shape[1]
+    offs = (p_new[:, None, :] + h * frames).reshape(-1, 3)
+    offs_m = (p_new[:, None, :] - h * frames).reshape(-1, 3)
+    grad_ori = (smooth_interpolate(offs, p_new, c_new, spacing, tree=tree)
+                - smooth_interpolate(offs_m, p_new, c_new, spacing, tree=tree)).reshape(n, k_dirs, channels) / (2 * h)
+    return frames, grad_ori
+
+
+def _seam_band(p_new: np.ndarray, c_new: np.ndarray, p_pr: np.ndarray, c_pr: np.ndarray, free: np.ndarray,
+               delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """L_boundary's samples: the free new samples within ``delta`` of a fixed colour, their
+    weights and the fixed colour they must meet, ``(indices, weights, targets)``.
+
+    The boundary is where the colours become free: the preserved samples and the new samples
+    that keep their colours (freedom 0: new surface on M_o keeps M_o's texture) are the fixed
+    colours the free ones must meet. Measured from the preserved samples alone, the part's
+    foot lay a band's width away, and it met M_o's surface 5-9 L* darker (albedo, in renders)."""
+    fixed = free == 0
+    anchor_p, anchor_c = np.vstack([p_pr, p_new[fixed]]), np.vstack([c_pr, c_new[fixed]])
+    dist, nearest = cKDTree(anchor_p).query(p_new)
+    band = np.flatnonzero((dist < delta) & ~fixed)
+    return band, boundary_weights(dist[band], delta), anchor_c[nearest[band]]
+
+
 def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=None,
                       config: TextureConfig | None = None, freedom=None, image=None,
                       **overrides) -> HarmonizationResult:
@@ -325,30 +355,14 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
     pad = 0.05 * diag + 2 * h
     residual_box = (lo - pad, hi + pad)
 
-    # ------------------------------------------- frozen gradients of C_new^ori
-    frames = tangent_frames(normals, n)                                  # (N, K, 3)
+    frames, grad_ori = _frozen_gradients(p_new, c_new, normals, h, spacing, tree_new)
     k_dirs = frames.shape[1]
-    offs = (p_new[:, None, :] + h * frames).reshape(-1, 3)
-    offs_m = (p_new[:, None, :] - h * frames).reshape(-1, 3)
-    grad_ori = (smooth_interpolate(offs, p_new, c_new, spacing, tree=tree_new)
-                - smooth_interpolate(offs_m, p_new, c_new, spacing, tree=tree_new)).reshape(n, k_dirs, channels) / (2 * h)
     rms = float(np.sqrt(np.mean(np.square(grad_ori))))
     gamma = cfg.gamma_scale * (rms if rms > 0 else 1.0 / diag)
     # Data-dependent constants enter the kernels as opaque values, not literals, so that a new
     # edit reuses the compiled kernels instead of recompiling them.
     h_op, inv_2h, gamma_op = (dr.opaque(mi.Float, x) for x in (h, 1.0 / (2 * h), gamma))
-
-    # ------------------------------------------------------------- seam band
-    # The boundary is where the colours become free: the preserved samples and the new samples
-    # that keep their colours (freedom 0: new surface on M_o keeps M_o's texture) are the fixed
-    # colours the free ones must meet. Measured from the preserved samples alone, the part's
-    # foot lay a band's width away, and it met M_o's surface 5-9 L* darker (albedo, in renders).
-    fixed = free == 0
-    anchor_p, anchor_c = np.vstack([p_pr, p_new[fixed]]), np.vstack([c_pr, c_new[fixed]])
-    dist, nearest = cKDTree(anchor_p).query(p_new)
-    band = np.flatnonzero((dist < delta) & ~fixed)
-    band_w = boundary_weights(dist[band], delta)
-    band_target = anchor_c[nearest[band]]
+    band, band_w, band_target = _seam_band(p_new, c_new, p_pr, c_pr, free, delta)
     use_boundary = cfg.theta_boundary > 0 and len(band) > 0
 
     # ----------------------------------------------------------- optimisation
