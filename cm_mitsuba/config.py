@@ -253,19 +253,16 @@ class FusionConfig:
             raise SpecError(f"fusion.colors must be 'generated' or 'image', got {self.colors!r}")
 
     @classmethod
-    def parse(cls, data, procedural_keys: tuple[str, ...] | None = None) -> "FusionConfig":
+    def parse(cls, data) -> "FusionConfig":
         """From the spec's JSON ``"fusion"`` object. Keys other than ``geometry``, ``texture`` and
-        ``colors`` are the procedural edit's; with ``procedural_keys`` they are checked against them."""
+        ``colors`` are the procedural edit's (the backend checks them:
+        :func:`~cm_mitsuba.pipeline.run.check_spec`)."""
         if isinstance(data, FusionConfig):
             return data
         if not isinstance(data, dict):
             raise SpecError(f"fusion must be a JSON object of options, got {json_kind(data)}")
         own = ("geometry", "texture", "colors")
         procedural = {k: v for k, v in data.items() if k not in own}
-        if procedural_keys is not None:
-            unknown = sorted(set(procedural) - set(procedural_keys))
-            if unknown:
-                raise SpecError(f"unknown fusion option(s) {unknown}; allowed: {', '.join(sorted({*own, *procedural_keys}))}")
         stages = {}
         for name, kind in (("geometry", GeometryConfig), ("texture", TextureConfig)):
             value = data.get(name, {})

@@ -329,11 +329,7 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
     # Only nodes near the band can move its level set; the rest stay at 0, which also keeps
     # both distance queries short.
     reach = ramp + 3.0 * float(grid.voxel_size.max())
-    # A node outside the free points' box grown by ``reach`` is farther than ``reach`` from all of
-    # them: only the nodes in that box are queried (most of a 100k-face mesh's grid is not).
-    box = np.all((nodes >= free_points.min(axis=0) - reach) & (nodes <= free_points.max(axis=0) + reach), axis=1)
-    d_free = np.full(len(nodes), np.inf)
-    d_free[box] = cKDTree(free_points).query(nodes[box], distance_upper_bound=reach)[0]
+    d_free = cKDTree(free_points).query(nodes, distance_upper_bound=reach)[0]
     weight = np.zeros(len(nodes))
     near = np.isfinite(d_free)
     if len(frozen_points) and near.any():
