@@ -25,23 +25,33 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cm-mitsuba", description=(
         "CraftMesh on Mitsuba 3: generative mesh editing by Poisson seamless fusion."))
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # the shared flags come after each subcommand's own, so that they close every --help
+    for add in (_demo_parser, _edit_parser, _fuse_parser, _render_parser, _batch_parser, _metrics_parser):
+        _common(add(sub))
+    return parser
 
+
+def _demo_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run a full default edit on a built-in textured object, write out/",
                        description="Run the default edit on a built-in textured object with the embedded "
                                    "procedural backend and write renders, normal maps, a seam heat map, "
                                    "the fused GLB and a JSON report.")
     p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default: out/)")
     p.add_argument("--fast", action="store_true", help="reduced iterations and resolution (a quick look)")
-    _common(p)
+    return p
 
+
+def _edit_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("edit", help="run an edit described by an edit-spec JSON file",
                        description="Run every stage of an edit (render, 2D edit, lift, align, extract, "
                                    "geometry and texture fusion) from an edit spec, e.g. scenes/insert/edit.json.")
     p.add_argument("spec", type=Path, help="edit spec (JSON)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<spec folder name>)")
     p.add_argument("--fast", action="store_true", help="reduced iterations and resolution")
-    _common(p)
+    return p
 
+
+def _fuse_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("fuse", help="fuse an aligned region mesh into a mesh (Boolean + Poisson blending)",
                        description="Boolean-merge an edited-region mesh M_r with M_o and blend the seam toward "
                                    "the aligned reference mesh M_e (all three already in one frame).")
@@ -52,8 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="insert (union) or delete (difference)")
     p.add_argument("--iterations", type=int, default=1000)
     p.add_argument("--out", type=Path, default=Path("out/fuse"), help="output folder")
-    _common(p)
+    return p
 
+
+def _render_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render a mesh file (PBR shaded, albedo, normals) or a scene XML to PNGs",
                        description="Render a mesh (OBJ/PLY/GLB/glTF/STL/OFF) or a built-in object with "
                                    "Mitsuba through the package's PBR and mesh passes; or a Mitsuba scene XML "
@@ -66,8 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", type=int, default=1, help="number of views (meshes; default 1)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="a scene's <default> value, e.g. --param res=128 (repeatable)")
-    _common(p)
+    return p
 
+
+def _batch_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("batch", help="run many edit specs (on Ray when installed), measure them, write a summary",
                        description="Run every edit spec into OUT/<spec name>/, each in a process of its own (a "
                                    "Ray task when Ray is installed): a case that fails, crashes or times out is "
@@ -86,8 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-metrics", action="store_true", help="do not measure the cases")
     p.add_argument("--scorer", action="append", default=[], metavar="NAME=WEIGHTS",
                    help="optional image-quality scorer: clip=WEIGHTS, nima=WEIGHTS or NAME=module:function")
-    _common(p)
+    return p
 
+
+def _metrics_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("metrics", help="seam metrics of a fused mesh against a reference",
                        description="Geometry seam metrics (dihedral angles in and outside the band, "
                                    "Chamfer to the reference, boundary step, bit-identity, validity).")
@@ -96,8 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--band", help=".npy boolean vertex mask of the band (default: every vertex)")
     p.add_argument("--boolean", help="Boolean result mesh, for the bit-identity counts")
     p.add_argument("--original", help="original mesh M_o, for the bit-identity counts")
-    _common(p)
-    return parser
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:

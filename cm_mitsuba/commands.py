@@ -106,12 +106,11 @@ def glb_texture_metrics(path, original: objects.TexturedMesh | None = None, seed
     of the GLB by glTF's rules next to the original (:mod:`cm_mitsuba.texture.seam`; needs the
     original), then on surface samples (CIEDE2000 across the seam, colour-distribution distance),
     and whether the preserved texels are bit-identical to the original's."""
-    from .texture.bake import load_glb_back
     from .mesh.core import sample_surface
     from .texture.metrics import distribution_distance, seam_delta_e
     from .texture.regions import transfer_colors
 
-    parts = load_glb_back(path)
+    parts = load_glb_parts(path)
     if not {"preserved", "new"} <= set(parts):
         return {}
     out = {}

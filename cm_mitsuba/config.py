@@ -234,8 +234,10 @@ class FusionConfig:
     texture      :class:`TextureConfig` (JSON: an object of its settings)
     colors       where the new region's colours come from: ``"generated"`` (M_e's) or
                  ``"image"`` (the edited image, projected through the camera)
-    procedural   the procedural backend's edit parameters (``kind``, ``point``, ``size``,
-                 ...), checked by :func:`~cm_mitsuba.edit.backends.procedural.edit_parameters`
+    procedural   the procedural backend's edit parameters as JSON (``kind``, ``point``,
+                 ``size``, ...): that backend's options, typed and checked by its
+                 :class:`~cm_mitsuba.edit.backends.procedural.ProceduralConfig` (this layer
+                 knows no backend)
     ============ ==================================================================
 
     :meth:`parse` reads the JSON form; the stage settings a spec leaves out keep their defaults

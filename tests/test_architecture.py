@@ -129,3 +129,28 @@ def test_the_checker_sees_a_violation(tmp_path):
     found = _imports("cm_mitsuba.geometry.blend", path)
     assert ("cm_mitsuba.texture.regions", ["_private"], 1) in found
     assert ("cm_mitsuba.geometry.boolean", [], 2) in found
+
+
+#: The longest function body (lines after the docstring) the package keeps: longer ones are split
+#: into named steps (docs/architecture.md).
+MAX_BODY_LINES = 60
+
+
+def _long_functions(source: str, where: str) -> list[str]:
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            has_doc = isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
+                and isinstance(body[0].value.value, str)
+            first = body[1].lineno if has_doc and len(body) > 1 else body[0].lineno
+            lines = node.end_lineno - first + 1
+            if lines > MAX_BODY_LINES:
+                found.append(f"{where}:{node.lineno} {node.name} ({lines} lines)")
+    return found
+
+
+def test_functions_are_short():
+    long = [f for name, path in MODULES.items() for f in _long_functions(path.read_text(), name)]
+    assert not long, "split these into named steps: " + "; ".join(long)
+    assert _long_functions("def f():\n    '''doc'''\n" + "    x = 1\n" * (MAX_BODY_LINES + 1), "probe")

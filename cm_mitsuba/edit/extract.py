@@ -338,14 +338,8 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
     operation = Operation.of(operation, (Operation.INSERT, Operation.DELETE), ExtractionError)
     ev, ef = _closed_mesh(aligned_reference_v, aligned_reference_f, "the aligned reference mesh")
     ov, of = _closed_mesh(original_v, original_f, "the original mesh")
-    diag = float(np.linalg.norm(ov.max(0) - ov.min(0)))
-    tau = 0.01 * diag if tau is None else float(tau)
-    sink = (2 * tau if operation is Operation.INSERT else 0.1 * tau) if sink is None else float(sink)
-    min_volume = (3 * tau) ** 3 if min_volume is None else float(min_volume)
-    if not (np.isfinite(tau) and tau > 0 and np.isfinite(sink) and sink > 0 and min_volume >= 0):
-        raise ExtractionError(f"need tau > 0, sink > 0 and min_volume >= 0, got {tau}, {sink}, {min_volume}")
+    tau, sink, min_volume = _thresholds(operation, ov, tau, sink, min_volume)
 
-    # ---------------------------- Which mesh has the extra part -------------------------
     # insert: M_e has it over M_o.  delete: M_o (inflated by sink) has it over M_e.
     if operation is Operation.INSERT:
         extra_v, extra_f, base_v, base_f = ev, ef, ov, of
@@ -355,7 +349,39 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
     h = max(tau / 2.5, float((base_v.max(0) - base_v.min(0)).max()) / max_grid)
     base = _Distance(base_v, base_f, min(h, tau) / 2)
 
-    # ---------------------------- Pieces more than tau outside --------------------------
+    pieces = _pieces_outside(extra, base, base_v, operation, tau, min_volume, max_grid)
+    parts = _plugged(pieces, extra, base, (extra_v, extra_f), (ev, ef), operation, tau, sink, min_volume, h)
+    if not parts:
+        raise ExtractionError(f"the reference adds nothing thicker than {1.75 * tau:.4g} (1.75 tau) over the original: "
+                              "nothing to extract; check the alignment, or lower tau")
+    region = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+    original = _solid(ov, of, "the original mesh")
+    if operation is Operation.INSERT:
+        region = region + _new_voids(original, region, h)
+    edited = original + region if operation is Operation.INSERT else original - region
+    reference = extra if operation is Operation.INSERT else _solid(ev, ef, "the aligned reference mesh")
+    extra_genus = max(0, edited.genus() - reference.genus())
+    rv, rf = _arrays(region)
+    changed = _changed_vertices(ev, (ov, of), (rv, rf), tau, sink)
+    return Extraction(rv, rf, changed, operation, tau, sink, len(parts), extra_genus)
+
+
+def _thresholds(operation: Operation, ov: np.ndarray, tau: float | None, sink: float | None,
+                min_volume: float | None) -> tuple[float, float, float]:
+    """``extract_region``'s tau, sink and min_volume, defaults filled in from M_o's size, or ExtractionError."""
+    diag = float(np.linalg.norm(ov.max(0) - ov.min(0)))
+    tau = 0.01 * diag if tau is None else float(tau)
+    sink = (2 * tau if operation is Operation.INSERT else 0.1 * tau) if sink is None else float(sink)
+    min_volume = (3 * tau) ** 3 if min_volume is None else float(min_volume)
+    if not (np.isfinite(tau) and tau > 0 and np.isfinite(sink) and sink > 0 and min_volume >= 0):
+        raise ExtractionError(f"need tau > 0, sink > 0 and min_volume >= 0, got {tau}, {sink}, {min_volume}")
+    return tau, sink, min_volume
+
+
+def _pieces_outside(extra: manifold3d.Manifold, base: _Distance, base_v: np.ndarray, operation: Operation,
+                    tau: float, min_volume: float, max_grid: int) -> list[manifold3d.Manifold]:
+    """The pieces of ``extra`` more than tau outside ``base`` and of at least ``min_volume``, or
+    ExtractionError when there are none."""
     hg = max(tau, float((base_v.max(0) - base_v.min(0)).max() + 4 * tau) / max_grid)
     origin, hi = base_v.min(0) - 2 * tau - 2 * hg, base_v.max(0) + 2 * tau + 2 * hg
     shape = _grid_shape(origin, hi, hg)
@@ -368,19 +394,26 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
             f"{'reference' if operation is Operation.INSERT else 'original'} lies more than tau={tau:.4g} outside "
             f"the {'original' if operation is Operation.INSERT else 'reference'} in a piece of volume >= {min_volume:.3g}); "
             "check the alignment and the operation, or lower tau")
+    return pieces
 
-    # ---------------------------- Plugs under each piece --------------------------------
+
+def _plugged(pieces: list[manifold3d.Manifold], extra: manifold3d.Manifold, base: _Distance,
+             extra_mesh: tuple[np.ndarray, np.ndarray], reference: tuple[np.ndarray, np.ndarray],
+             operation: Operation, tau: float, sink: float, min_volume: float, h: float
+             ) -> list[manifold3d.Manifold]:
+    """Each piece joined to its footprint plug (an insert's lip cut off first); pieces that were
+    all lip are dropped, so the list may be empty."""
     # insert: the footprint reaches out to where M_e stands 1.75 tau above M_o (lifted 1.5 tau,
     # a quarter tau inside), and the piece's tapering lip beyond it (M_e between tau and 1.75 tau
     # above M_o) is cut off: left on, that lip is a flap hovering over M_o with a slot under it, a
     # sheet the union keeps and the geometry blend cannot lay onto M_e's single surface (the
     # band folds there).  delete: the footprint is grown by tau / 2 instead, and has no lip.
     lift, margin = (1.5 * tau, 0.25 * tau) if operation is Operation.INSERT else (2.0 * tau, -0.5 * tau)
-    grow = None if operation is Operation.INSERT else (extra_v, extra_f)
+    grow = None if operation is Operation.INSERT else extra_mesh
     # insert: the lifted points are tested against M_e itself, not the piece: the piece is M_e
     # minus a coarse offset of M_o, which round a thin part of M_o (a fin) is wider than the
     # lift, and the plug then left the carved shell open there (tunnels through M_r).
-    lift_into = _Distance(ev, ef, h / 2) if operation is Operation.INSERT else None
+    lift_into = _Distance(*reference, h / 2) if operation is Operation.INSERT else None
     parts = []
     for piece in pieces:
         plug, lip = _footprint_plug(piece, base, tau, sink, lift, margin, h, grow, with_lip=operation is Operation.INSERT,
@@ -394,20 +427,12 @@ def extract_region(aligned_reference_v, aligned_reference_f, original_v, origina
             piece = manifold3d.Manifold.batch_boolean(
                 [piece] + [p for p in (extra ^ plug).decompose() if (p ^ piece).volume() > 0], manifold3d.OpType.Add)
         parts.append(piece)
-    if not parts:
-        raise ExtractionError(f"the reference adds nothing thicker than {1.75 * tau:.4g} (1.75 tau) over the original: "
-                              "nothing to extract; check the alignment, or lower tau")
-    region = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
-    original = _solid(ov, of, "the original mesh")
-    if operation is Operation.INSERT:
-        region = region + _new_voids(original, region, h)
-    edited = original + region if operation is Operation.INSERT else original - region
-    reference = extra if operation is Operation.INSERT else _solid(ev, ef, "the aligned reference mesh")
-    extra_genus = max(0, edited.genus() - reference.genus())
-    rv, rf = _arrays(region)
+    return parts
 
-    # ---------------------------- Changed reference vertices ----------------------------
-    to_original = _Distance(ov, of, tau / 4).unsigned(ev)[0]
-    near_region = _Distance(rv, rf, tau / 4).unsigned(ev, band=sink + 3 * tau)[0]
-    changed = (to_original > tau) & np.isfinite(near_region)
-    return Extraction(rv, rf, changed, operation, tau, sink, len(parts), extra_genus)
+
+def _changed_vertices(ev: np.ndarray, original: tuple[np.ndarray, np.ndarray], region: tuple[np.ndarray, np.ndarray],
+                      tau: float, sink: float) -> np.ndarray:
+    """(N,) bool per vertex of M_e: farther than tau from M_o and next to M_r (the generated edit)."""
+    to_original = _Distance(*original, tau / 4).unsigned(ev)[0]
+    near_region = _Distance(*region, tau / 4).unsigned(ev, band=sink + 3 * tau)[0]
+    return (to_original > tau) & np.isfinite(near_region)

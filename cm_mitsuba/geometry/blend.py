@@ -564,14 +564,31 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     free_faces = free[ft].all(axis=1)
     target_edge = cfg.target_edge or band_edge_length(vt, ft, regions, ve, fe)
 
-    grid, (lo, hi), node_free = _band_grid((vt, ft), (ve, fe), free, regions, target_edge, cfg)
-    voxel = float(grid.voxel_size.min())
+    grid, box, node_free = _band_grid((vt, ft), (ve, fe), free, regions, target_edge, cfg)
     targets = _supervision((vt, ft), (ve, fe), free, free_faces, regions, cfg)
-    views = [t.view for t in targets]
-    sensors = [v.sensor(1) for v in views]
-    tgt = [(mi.TensorXf(t.n_p), mi.TensorXf(t.weight.astype(np.float32)), mi.TensorXf(t.depth_t)) for t in targets]
+    binder = _Binder(boolean, (ve, fe), free, regions, grid, box, targets, target_edge, cfg, start)
+    timings = {"setup": time.perf_counter() - start}
+    loop_start = time.perf_counter()
+    best_values, losses, interrupted = _optimise(grid, node_free, targets, regions, cfg)
+    timings["loop"] = time.perf_counter() - loop_start
 
-    # ---------------------------- Optimisation --------------------------------
+    if cfg.iterations == 0:
+        return binder.warm(losses, interrupted, timings) if cfg.warm_start else binder.bound(
+            best_values, losses, interrupted, timings)
+    result = binder.bound(best_values, losses, interrupted, timings)
+    if cfg.warm_start:
+        result.warm = binder.warm([], False, {"setup": timings["setup"], "loop": 0.0})
+    return result
+
+
+def _optimise(grid: SDFGrid, node_free: mi.Float, targets: list[ViewTargets], regions: IntersectionRegions,
+              cfg: GeometryConfig) -> tuple[np.ndarray, list[float], bool]:
+    """Adam on the grid's values against the views' targets, one view per step: the values at the
+    lowest recent loss (checked every ``bind_every`` steps; the mesh is bound to them once, at the
+    end), every step's loss, and whether Ctrl-C stopped it. ``grid`` is left at the warm start."""
+    voxel = float(grid.voxel_size.min())
+    sensors = [t.view.sensor(1) for t in targets]
+    tgt = [(mi.TensorXf(t.n_p), mi.TensorXf(t.weight.astype(np.float32)), mi.TensorXf(t.depth_t)) for t in targets]
     integrator = mi.load_dict(integrator_dict(grid, max_steps=128))
     params = mi.traverse(integrator)
     opt = dr.opt.Adam(lr=cfg.learning_rate * voxel)
@@ -579,13 +596,8 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     params.update(opt)
     scene = mi.load_dict({"type": "scene"})
     depth_tol = max(0.5 * regions.eps0, 4 * voxel)
-
-    timings = {"setup": time.perf_counter() - start}
-    # The grid at the lowest recent loss is kept (checked every bind_every steps); the mesh is
-    # bound to it once, at the end.
     best_loss, best_values = math.inf, grid.to_numpy()
     initial = mi.TensorXf(best_values)
-    loop_start = time.perf_counter()
     losses: list[float] = []
     bar = _progress(cfg)
     interrupted = False
@@ -595,7 +607,7 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
                 if stop:
                     interrupted = True
                     break
-                k = it % len(views)
+                k = it % len(sensors)
                 image = mi.render(scene, params, sensor=sensors[k], integrator=integrator, spp=1, seed=it)
                 aov = sdf_outputs(image)
                 n_hat, cov, depth = aov["normal"], aov["coverage"][:, :, 0], aov["depth"][:, :, 0]
@@ -616,7 +628,7 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
                     bar.update(1)
                     bar.set_postfix(loss=f"{value:.4f}")
                 if (it + 1) % cfg.bind_every == 0 or it + 1 == cfg.iterations:
-                    recent = float(np.mean(losses[-len(views):]))
+                    recent = float(np.mean(losses[-len(sensors):]))
                     if recent <= best_loss:
                         best_loss, best_values = recent, np.array(params["grid"].array, np.float32).reshape(grid.shape)
     except KeyboardInterrupt:
@@ -624,45 +636,51 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     finally:
         if bar is not None:
             bar.close()
-    timings["loop"] = time.perf_counter() - loop_start
-    seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
+    grid.values = initial
+    return best_values, losses, interrupted
 
-    surfaces = (Surface(vt, ft), Surface(ve, fe), seam) if cfg.settle else None
 
-    def bound(values: np.ndarray, run: list[float], stopped: bool, spent: dict,
+class _Binder:
+    """Binds the Boolean's band to a field: the optimised grid's, or the warm start's."""
+
+    def __init__(self, boolean: BooleanResult, reference, free, regions, grid: SDFGrid, box, targets,
+                 target_edge: float, cfg: GeometryConfig, start: float):
+        self.boolean, self.reference, self.free, self.regions = boolean, reference, free, regions
+        self.grid, self.box, self.targets, self.target_edge = grid, box, targets, target_edge
+        self.cfg, self.start = cfg, start
+        self.initial = grid.to_numpy()
+        seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
+        self.surfaces = ((Surface(boolean.vertices, boolean.faces), Surface(*reference), seam)
+                         if cfg.settle else None)
+
+    def bound(self, values: np.ndarray, run: list[float], stopped: bool, spent: dict,
               exact: MeshBlendField | None = None, rounds: int = 4) -> BlendResult:
-        field_ = SDFGrid(values, grid.bbox_min, grid.bbox_max)
+        vt, ft, cfg = self.boolean.vertices, self.boolean.faces, self.cfg
+        field_ = SDFGrid(values, self.grid.bbox_min, self.grid.bbox_max)
         t0 = time.perf_counter()
-        v_out, f_out, band, frozen = bind_valid_band(vt, ft, free, exact or field_, target_edge,
-                                                     cfg.remesh_iterations, rounds, reference=surfaces)
-        result = BlendResult(v_out, f_out, band, regions, field_, targets, free, run, len(run),
-                             time.perf_counter() - start, stopped, {**spent, "bind": time.perf_counter() - t0})
+        v_out, f_out, band, frozen = bind_valid_band(vt, ft, self.free, exact or field_, self.target_edge,
+                                                     cfg.remesh_iterations, rounds, reference=self.surfaces)
+        result = BlendResult(v_out, f_out, band, self.regions, field_, self.targets, self.free, run, len(run),
+                             time.perf_counter() - self.start, stopped, {**spent, "bind": time.perf_counter() - t0})
         result.refrozen, result.bound_to = frozen, "mesh" if exact else "grid"
         return result
 
-    def warm(run: list[float], stopped: bool, spent: dict) -> BlendResult:
-        # The warm start's field is known without its grid, from the two meshes' distances. Bound
-        # to that instead, the band keeps a sharper seam where the grid's band was clean, and
-        # where the grid's band broke it mostly breaks as well, but not always (finding 13 of
-        # docs/geometry_fidelity.md): so where the grid's band had to give vertices back, the
-        # exact field is tried as it is (no refreezing rounds: a band it breaks costs one bind)
-        # and a clean band it gives is the candidate.
-        values = np.array(initial.array, np.float32).reshape(grid.shape)
-        on_grid = bound(values, run, stopped, spent)
-        if not (cfg.exact_rebind and on_grid.refrozen):
+    def warm(self, run: list[float], stopped: bool, spent: dict) -> BlendResult:
+        """The warm start bound without optimising. Its field is known without its grid, from
+        the two meshes' distances. Bound to that instead, the band keeps a sharper seam where the
+        grid's band was clean, and where the grid's band broke it mostly breaks as well, but not
+        always (finding 13 of docs/geometry_fidelity.md): so where the grid's band had to give
+        vertices back, the exact field is tried as it is (no refreezing rounds: a band it breaks
+        costs one bind) and a clean band it gives is the candidate."""
+        values = np.array(self.initial, np.float32).reshape(self.grid.shape)
+        on_grid = self.bound(values, run, stopped, spent)
+        if not (self.cfg.exact_rebind and on_grid.refrozen):
             return on_grid
-        exact = MeshBlendField((vt, ft), (ve, fe), free, cfg.falloff * regions.eps1, (lo, hi))
-        on_mesh = bound(values, run, stopped, spent, exact, rounds=0)
+        exact = MeshBlendField((self.boolean.vertices, self.boolean.faces), self.reference, self.free,
+                               self.cfg.falloff * self.regions.eps1, self.box)
+        on_mesh = self.bound(values, run, stopped, spent, exact, rounds=0)
         on_mesh.timings["bind"] += on_grid.timings["bind"]
         return on_mesh if on_mesh.refrozen == 0 else replace(on_grid, timings=on_mesh.timings)
-
-    if cfg.iterations == 0:
-        return warm(losses, interrupted, timings) if cfg.warm_start else bound(best_values, losses, interrupted,
-                                                                                timings)
-    result = bound(best_values, losses, interrupted, timings)
-    if cfg.warm_start:
-        result.warm = warm([], False, {"setup": timings["setup"], "loop": 0.0})
-    return result
 
 
 def _band_grid(boolean_mesh, reference_mesh, free: np.ndarray, regions: IntersectionRegions, target_edge: float,
@@ -768,10 +786,71 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     ``BlendResult.attempts`` lists the tries (``kept`` marks the one used). If the Boolean
     itself is invalid, raises :class:`~cm_mitsuba.errors.InvalidResult`.
     """
-    # before measuring it: empty or NaN meshes get a clear error (defects are judged by the Boolean)
     start = time.perf_counter()
     operation = Operation.of(operation, error=BooleanMergeError)
+    # before measuring it: empty or NaN meshes get a clear error (defects are judged by the Boolean)
     v_o, f_o = checked_arrays(*original, "original", MeshDefectError)
+    boolean = _checked_boolean((v_o, f_o), region, operation, config, check_region)
+    boolean_seconds = time.perf_counter() - start
+    # The blend runs in a unit frame (centred, unit diagonal), so nothing in it depends on the
+    # mesh's scale or position; results come back with the Boolean's exact coordinates.
+    frame = UnitFrame.of(boolean.vertices)
+    unit_boolean = replace(boolean, vertices=frame.to_unit(boolean.vertices))
+    unit_reference = (frame.to_unit(np.asarray(reference[0], np.float64)), reference[1])
+    base = frame.config_to_unit(config or GeometryConfig())
+    guard = _Guard(boolean, reference, (v_o, f_o))
+    attempts = []
+    valid = []                  # (score, order, blend) of the attempts that passed
+    interrupted = False
+    spent: dict = {}            # time of all the attempts, not only the kept one's
+    losses: list[float] = []    # the last optimisation's, shown even when its warm start is kept
+    for changes in retry_settings(base, 1.0):
+        # The exact field is the same for the finer grid of the second setting, and with the third's
+        # narrower band its bands broke as often as the grid's (finding 13): it is tried once.
+        first = not attempts
+        optimised = blend_geometry(unit_boolean, *unit_reference,
+                                   replace(base, **changes, exact_rebind=base.exact_rebind and first))
+        # Of all valid candidates the best seam is kept, so the optimisation never ships a band
+        # worse than the one it started from. A setting whose valid candidates all had to give
+        # parts of the band back to the Boolean (refrozen) keeps the Boolean's crease there:
+        # then the safer settings are tried too.
+        clean = False
+        for blend, settings in ((optimised.warm, {**changes, "iterations": 0}), (optimised, changes)):
+            if blend is None:
+                continue
+            blend = frame.from_unit(replace(blend, warm=None), boolean)
+            defects, score = guard.judge(blend)
+            attempts.append({"settings": frame.settings_from_unit(settings), "defects": defects,
+                             "refrozen": int(blend.refrozen), "iterations": blend.iterations_run,
+                             "field": blend.bound_to, "kept": False})
+            if not defects:
+                valid.append((score, len(attempts) - 1, blend))
+                attempts[-1]["score"] = score
+                clean |= blend.refrozen == 0
+        interrupted |= blend.interrupted
+        losses = blend.losses or losses
+        spent = {k: spent.get(k, 0.0) + blend.timings.get(k, 0.0) for k in ("setup", "loop", "bind")}
+        if optimised.warm is not None:
+            spent["bind"] += optimised.warm.timings["bind"]
+        if clean or interrupted:
+            break
+    if valid:
+        _, kept, blend = min(valid, key=lambda item: item[:2])
+        attempts[kept]["kept"], defects = True, []
+        blend = replace(blend, losses=blend.losses or losses)
+    blend.interrupted = interrupted
+    blend.attempts = attempts
+    blend.timings = {**blend.timings, **spent, "boolean": boolean_seconds, "checks": guard.seconds}
+    blend = blend.rejected_for(boolean, defects) if defects else blend
+    blend.validated = True
+    return boolean, blend
+
+
+def _checked_boolean(original: tuple[np.ndarray, np.ndarray], region, operation: Operation,
+                     config: GeometryConfig | None, check_region: bool) -> BooleanResult:
+    """The Boolean of M_o and the region refined to M_o's resolution near M_o, or
+    :class:`~cm_mitsuba.errors.InvalidResult` when it is not a valid solid."""
+    v_o, f_o = original
     edge = float(np.median(edge_lengths(v_o, f_o)))
     parts = region if operation.two_parts else (region,)
     if check_region:
@@ -796,69 +875,33 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
         raise InvalidResult("the Boolean of the original and the edited region is not a valid solid ("
                             + "; ".join(boolean_defects) + "); check the edited region (regions.ply) for "
                             "self-intersections or thin slivers")
-    boolean_seconds = time.perf_counter() - start
-    # The blend runs in a unit frame (centred, unit diagonal), so nothing in it depends on the
-    # mesh's scale or position; results come back with the Boolean's exact coordinates.
-    frame = UnitFrame.of(boolean.vertices)
-    unit_boolean = replace(boolean, vertices=frame.to_unit(boolean.vertices))
-    unit_reference = (frame.to_unit(np.asarray(reference[0], np.float64)), reference[1])
-    base = frame.config_to_unit(config or GeometryConfig())
-    attempts = []
-    checks = 0.0
-    plain = None
-    valid = []                  # (score, order, blend) of the attempts that passed
-    interrupted = False
-    spent: dict = {}            # time of all the attempts, not only the kept one's
-    losses: list[float] = []    # the last optimisation's, shown even when its warm start is kept
-    for changes in retry_settings(base, 1.0):
-        # The exact field is the same for the finer grid of the second setting, and with the third's
-        # narrower band its bands broke as often as the grid's (finding 13): it is tried once.
-        first = not attempts
-        optimised = blend_geometry(unit_boolean, *unit_reference,
-                                   replace(base, **changes, exact_rebind=base.exact_rebind and first))
-        # Of all valid candidates the best seam is kept, so the optimisation never ships a band
-        # worse than the one it started from. A setting whose valid candidates all had to give
-        # parts of the band back to the Boolean (refrozen) keeps the Boolean's crease there:
-        # then the safer settings are tried too.
-        clean = False
-        for blend, settings in ((optimised.warm, {**changes, "iterations": 0}), (optimised, changes)):
-            if blend is None:
-                continue
-            blend = frame.from_unit(replace(blend, warm=None), boolean)
-            t0 = time.perf_counter()
-            defects = new_defects(blend.vertices, blend.faces, v_o, f_o, embedded=(boolean.vertices, boolean.faces))
-            if not defects:
-                if plain is None:
-                    plain = seam_figures(boolean.vertices, boolean.faces, boolean, blend.regions.eps1, reference,
-                                         (v_o, f_o))
-                figures = seam_figures(blend.vertices, blend.faces, boolean, blend.regions.eps1, reference, (v_o, f_o))
-                defects = worse_than(figures, plain)
-                if not defects:
-                    valid.append((seam_score(figures, plain), len(attempts), blend))
-            checks += time.perf_counter() - t0
-            attempts.append({"settings": frame.settings_from_unit(settings), "defects": defects,
-                             "refrozen": int(blend.refrozen), "iterations": blend.iterations_run,
-                             "field": blend.bound_to, "kept": False})
-            if not defects:
-                attempts[-1]["score"] = valid[-1][0]
-                clean |= blend.refrozen == 0
-        interrupted |= blend.interrupted
-        losses = blend.losses or losses
-        spent = {k: spent.get(k, 0.0) + blend.timings.get(k, 0.0) for k in ("setup", "loop", "bind")}
-        if optimised.warm is not None:
-            spent["bind"] += optimised.warm.timings["bind"]
-        if clean or interrupted:
-            break
-    if valid:
-        _, kept, blend = min(valid, key=lambda item: item[:2])
-        attempts[kept]["kept"], defects = True, []
-        blend = replace(blend, losses=blend.losses or losses)
-    blend.interrupted = interrupted
-    blend.attempts = attempts
-    blend.timings = {**blend.timings, **spent, "boolean": boolean_seconds, "checks": checks}
-    blend = blend.rejected_for(boolean, defects) if defects else blend
-    blend.validated = True
-    return boolean, blend
+    return boolean
+
+
+class _Guard:
+    """What :func:`fuse_geometry` asks of each candidate: no new defects, and a seam no worse than
+    the plain Boolean's (whose figures are measured once, for the first valid candidate)."""
+
+    def __init__(self, boolean: BooleanResult, reference, original):
+        self.boolean, self.reference, self.original = boolean, reference, original
+        self.plain: dict | None = None
+        self.seconds = 0.0
+
+    def judge(self, blend: BlendResult) -> tuple[list[str], float | None]:
+        """(why the candidate is refused, its :func:`seam_score` when it is not)."""
+        t0 = time.perf_counter()
+        b = self.boolean
+        defects = new_defects(blend.vertices, blend.faces, *self.original, embedded=(b.vertices, b.faces))
+        score = None
+        if not defects:
+            figure = lambda v, f: seam_figures(v, f, b, blend.regions.eps1, self.reference, self.original)  # noqa: E731
+            if self.plain is None:
+                self.plain = figure(b.vertices, b.faces)
+            figures = figure(blend.vertices, blend.faces)
+            defects = worse_than(figures, self.plain)
+            score = None if defects else seam_score(figures, self.plain)
+        self.seconds += time.perf_counter() - t0
+        return defects, score
 
 
 def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference, original) -> dict:

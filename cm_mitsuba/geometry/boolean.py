@@ -581,6 +581,44 @@ def _check_difference(face_source, bits, cutter: str) -> None:
                                 "would only carve an internal cavity; move it so it crosses the surface")
 
 
+def _operands(region, operation: Operation, check_region: bool
+              ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], list[str]]:
+    """Per source tag, the prepared arrays of the region (or of a replacement's cut and new part)
+    and their cleaned→caller vertex map, and the notes on what was repaired."""
+    if operation.two_parts:
+        if not (isinstance(region, (tuple, list)) and len(region) == 2
+                and not isinstance(region[0], np.ndarray)):
+            raise TypeError("replace takes region=(cut, new): two meshes, the solid to remove "
+                            "from the original and the part to unite with the rest")
+        named = (("cut", CUT, region[0]), ("new", REGION, region[1]))
+    else:
+        named = (("region", REGION, region),)
+    notes: list[str] = []
+    operands: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for name, tag, mesh in named:
+        v, f, kept, repaired = _prepared_operand(mesh, name, check_region)
+        operands[tag] = (v, f, kept)
+        notes += repaired
+    return operands, notes
+
+
+def _check_union(face_source, bits, operation: Operation) -> None:
+    """Raise unless the region (a replacement's new part) meets the original along a seam."""
+    if ((bits >> REGION & 1) & (_popcount(bits) >= 2)).any():
+        return
+    # no seam: say which way the operands miss each other, so the caller knows how to move them
+    part = "new part" if operation.two_parts else "region"
+    if not (face_source == REGION).any():
+        raise BooleanMergeError(f"no intersection: the {part} lies entirely inside the "
+                                f"{'rest of the ' if operation.two_parts else ''}original, so the "
+                                "union adds nothing; move it so it crosses the surface")
+    if operation is Operation.INSERT and not (face_source == ORIGINAL).any():
+        raise BooleanMergeError("no intersection: the region encloses the whole original, "
+                                "so the union is just the region")
+    raise BooleanMergeError(f"no intersection: the {part} does not touch the original; "
+                            "move it so it overlaps the surface")
+
+
 def _source_bits(faces: np.ndarray, face_source: np.ndarray, n: int) -> np.ndarray:
     """Per vertex, the set of face sources around it as bits (1 << source)."""
     bits = np.zeros(n, np.int64)
@@ -633,20 +671,7 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
         else check_region_self_intersections
     raw_v, raw_f = as_mesh_arrays(original, "original")
     v_o, f_o, kept_o = weld(raw_v, raw_f)
-    if operation.two_parts:
-        if not (isinstance(region, (tuple, list)) and len(region) == 2
-                and not isinstance(region[0], np.ndarray)):
-            raise TypeError("replace takes region=(cut, new): two meshes, the solid to remove "
-                            "from the original and the part to unite with the rest")
-        named = (("cut", CUT, region[0]), ("new", REGION, region[1]))
-    else:
-        named = (("region", REGION, region),)
-    notes: list[str] = []
-    operands: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    for name, tag, mesh in named:
-        v, f, kept, repaired = _prepared_operand(mesh, name, check_region)
-        operands[tag] = (v, f, kept)
-        notes += repaired
+    operands, notes = _operands(region, operation, check_region)
     surfaces = [(v, f) for v, f, _ in operands.values()]
 
     diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0))) if len(v_o) else 0.0
@@ -685,17 +710,8 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
 
     if operation is Operation.DELETE:
         _check_difference(face_source, bits, "region")
-    elif not ((bits >> REGION & 1) & (_popcount(bits) >= 2)).any():
-        part = "new part" if operation.two_parts else "region"
-        if not (face_source == REGION).any():
-            raise BooleanMergeError(f"no intersection: the {part} lies entirely inside the "
-                                    f"{'rest of the ' if operation.two_parts else ''}original, so the "
-                                    "union adds nothing; move it so it crosses the surface")
-        if operation is Operation.INSERT and not (face_source == ORIGINAL).any():
-            raise BooleanMergeError("no intersection: the region encloses the whole original, "
-                                    "so the union is just the region")
-        raise BooleanMergeError(f"no intersection: the {part} does not touch the original; "
-                                "move it so it overlaps the surface")
+    else:
+        _check_union(face_source, bits, operation)
     seam = np.flatnonzero(_popcount(bits) >= 2)
     return BooleanResult(vertices, faces, face_source, vertex_source, source_index, seam, operation,
                          tuple(notes))

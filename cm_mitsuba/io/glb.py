@@ -65,12 +65,20 @@ def _accessor(doc: dict, binary: bytes, index: int) -> np.ndarray:
 
 def glb_problems(path: str | os.PathLike) -> list[str]:
     """What is structurally wrong with a GLB file: a list of messages, empty when it is sound."""
-    from PIL import Image
-
     try:
         doc, binary = _chunks(Path(path).read_bytes())
     except (OSError, ValueError, struct.error, UnicodeDecodeError) as exc:
         return [f"unreadable: {exc}"]
+    problems = _buffer_problems(doc, binary)
+    n_materials = len(doc.get("materials", []))
+    for m, mesh in enumerate(doc.get("meshes", [])):
+        for p, prim in enumerate(mesh.get("primitives", [])):
+            problems += _primitive_problems(doc, binary, prim, f"mesh {m} primitive {p}", n_materials)
+    return problems + _material_problems(doc) + _image_problems(doc, binary)
+
+
+def _buffer_problems(doc: dict, binary: bytes) -> list[str]:
+    """The asset version, and buffer 0 and the buffer views inside the BIN chunk."""
     problems = []
     if doc.get("asset", {}).get("version") != "2.0":
         problems.append("asset.version is not 2.0")
@@ -80,35 +88,44 @@ def glb_problems(path: str | os.PathLike) -> list[str]:
     for k, view in enumerate(doc.get("bufferViews", [])):
         if view.get("byteOffset", 0) + view["byteLength"] > len(binary):
             problems.append(f"bufferView {k} runs past the buffer")
-    n_materials = len(doc.get("materials", []))
-    for m, mesh in enumerate(doc.get("meshes", [])):
-        for p, prim in enumerate(mesh.get("primitives", [])):
-            where = f"mesh {m} primitive {p}"
-            attrs = prim.get("attributes", {})
-            try:
-                pos = _accessor(doc, binary, attrs["POSITION"]).astype(np.float64)
-                acc = doc["accessors"][attrs["POSITION"]]
-                if "min" not in acc or "max" not in acc:
-                    problems.append(f"{where}: POSITION has no min/max")
-                elif not (np.allclose(pos.min(0), acc["min"]) and np.allclose(pos.max(0), acc["max"])):
-                    problems.append(f"{where}: POSITION min/max do not match the data")
-                if not np.isfinite(pos).all():
-                    problems.append(f"{where}: non-finite positions")
-                for name in ("NORMAL", "TEXCOORD_0"):
-                    if name in attrs:
-                        data = _accessor(doc, binary, attrs[name])
-                        if len(data) != len(pos):
-                            problems.append(f"{where}: {name} has {len(data)} entries for {len(pos)} positions")
-                        if name == "NORMAL" and np.abs(np.linalg.norm(data, axis=1) - 1).max() > 5e-4:
-                            problems.append(f"{where}: NORMAL vectors are not unit length")
-                if "indices" in prim:
-                    idx = _accessor(doc, binary, prim["indices"]).ravel()
-                    if len(idx) % 3 or (len(idx) and idx.max() >= len(pos)):
-                        problems.append(f"{where}: indices are not triangles inside the vertex range")
-            except (KeyError, IndexError, ValueError) as exc:
-                problems.append(f"{where}: {exc}")
-            if "material" in prim and not 0 <= prim["material"] < n_materials:
-                problems.append(f"{where}: material {prim['material']} does not exist")
+    return problems
+
+
+def _primitive_problems(doc: dict, binary: bytes, prim: dict, where: str, n_materials: int) -> list[str]:
+    """One primitive's accessors (bounds, finiteness, counts, unit normals, indices) and material."""
+    problems = []
+    attrs = prim.get("attributes", {})
+    # a broken accessor ends this primitive's data checks with one message, after what they found
+    try:
+        pos = _accessor(doc, binary, attrs["POSITION"]).astype(np.float64)
+        acc = doc["accessors"][attrs["POSITION"]]
+        if "min" not in acc or "max" not in acc:
+            problems.append(f"{where}: POSITION has no min/max")
+        elif not (np.allclose(pos.min(0), acc["min"]) and np.allclose(pos.max(0), acc["max"])):
+            problems.append(f"{where}: POSITION min/max do not match the data")
+        if not np.isfinite(pos).all():
+            problems.append(f"{where}: non-finite positions")
+        for name in ("NORMAL", "TEXCOORD_0"):
+            if name in attrs:
+                data = _accessor(doc, binary, attrs[name])
+                if len(data) != len(pos):
+                    problems.append(f"{where}: {name} has {len(data)} entries for {len(pos)} positions")
+                if name == "NORMAL" and np.abs(np.linalg.norm(data, axis=1) - 1).max() > 5e-4:
+                    problems.append(f"{where}: NORMAL vectors are not unit length")
+        if "indices" in prim:
+            idx = _accessor(doc, binary, prim["indices"]).ravel()
+            if len(idx) % 3 or (len(idx) and idx.max() >= len(pos)):
+                problems.append(f"{where}: indices are not triangles inside the vertex range")
+    except (KeyError, IndexError, ValueError) as exc:
+        problems.append(f"{where}: {exc}")
+    if "material" in prim and not 0 <= prim["material"] < n_materials:
+        problems.append(f"{where}: material {prim['material']} does not exist")
+    return problems
+
+
+def _material_problems(doc: dict) -> list[str]:
+    """Material factors in [0, 1], and the textures materials name and their images exist."""
+    problems = []
     textures, images = doc.get("textures", []), doc.get("images", [])
     for k, mat in enumerate(doc.get("materials", [])):
         pbr = mat.get("pbrMetallicRoughness", {})
@@ -121,7 +138,15 @@ def glb_problems(path: str | os.PathLike) -> list[str]:
     for k, tex in enumerate(textures):
         if not 0 <= tex.get("source", -1) < len(images):
             problems.append(f"texture {k}: no image")
-    for k, image in enumerate(images):
+    return problems
+
+
+def _image_problems(doc: dict, binary: bytes) -> list[str]:
+    """Images whose bytes Pillow cannot decode."""
+    from PIL import Image
+
+    problems = []
+    for k, image in enumerate(doc.get("images", [])):
         try:
             view = doc["bufferViews"][image["bufferView"]]
             start = view.get("byteOffset", 0)

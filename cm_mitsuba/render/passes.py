@@ -10,8 +10,9 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from .cameras import View
+from .cameras import View, rig
 from ..io.color import to_linear
+from ..io.files import load_glb_parts
 from ..mesh.core import to_mitsuba, vertex_normals
 from ..mesh.objects import GREY, TexturedMesh
 from ..plugins.mesh_aov import MeshAOVIntegrator, split_aovs
@@ -110,6 +111,19 @@ def render_pbr(meshes: list[mi.Mesh] | mi.Mesh, view: View, spp: int = 16, max_d
     out = {k: np.array(v) for k, v in split_aovs(image, integrator.aov_names()).items()}
     out["rgb"] = np.array(image)[..., :3]
     return out
+
+
+def render_glb(path, resolution: int = 32, spp: int = 4) -> np.ndarray:
+    """A Mitsuba render (H,W,3 linear RGB) of a GLB read back by glTF's rules
+    (:func:`cm_mitsuba.io.files.load_glb_parts`), framed by one rig view.
+
+    Each part renders with its own glTF material (base colour texture x factor, roughness
+    and metallic from the metallic-roughness texture's G and B x factors).
+    """
+    parts = load_glb_parts(path)
+    points = np.vstack([m.vertices for m in parts.values()])
+    view = rig(points, n_views=1, elevations=(30.0,), resolution=int(resolution))[0]
+    return render_pbr([mitsuba_mesh(m) for m in parts.values()], view, spp=spp)["rgb"]
 
 
 def render_mesh_pass(vertices: np.ndarray, faces: np.ndarray, view: View, face_mask: np.ndarray | None = None,

@@ -311,6 +311,131 @@ def _seam_band(p_new: np.ndarray, c_new: np.ndarray, p_pr: np.ndarray, c_pr: np.
     return band, boundary_weights(dist[band], delta), anchor_c[nearest[band]]
 
 
+class _Problem:
+    """Everything one harmonisation step reads, on the device once: a step uploads only index
+    arrays. (Kernels bake in the alignment of every input buffer, so fresh uploads per step
+    would multiply kernel variants and recompilations.) Data-dependent constants enter the
+    kernels as opaque values, not literals, so that a new edit reuses the compiled kernels."""
+
+    def __init__(self, p_new, c_new, p_pr, c_pr, free, frames, grad_ori, band, band_w, band_target,
+                 image_arrays, h: float, gamma: float, cfg: TextureConfig):
+        self.n, self.n_pr, self.band = len(p_new), len(c_pr), band
+        self.k_dirs = frames.shape[1]
+        self.h, self.inv_2h, self.gamma = (dr.opaque(mi.Float, x) for x in (h, 1.0 / (2 * h), gamma))
+        with dr.suspend_grad():
+            self.pr_loss_space = _to_loss_space(_floats(c_pr), cfg.space)
+            self.p, self.c = _floats(p_new), _floats(c_new)
+            self.free = mi.Float(free.astype(np.float32))
+            self.frames = [_floats(frames[:, k]) for k in range(self.k_dirs)]
+            self.g0 = [_floats(grad_ori[:, k]) for k in range(self.k_dirs)]
+            self.band_c, self.band_w = _floats(band_target), mi.Float(band_w.astype(np.float32))
+            dr.eval(self.pr_loss_space, self.p, self.c, self.free, self.frames, self.g0, self.band_c, self.band_w)
+            self.image = None
+            if cfg.theta_image > 0 and image_arrays is not None:
+                self.image = [_floats(a) if a.ndim == 2 else mi.Float(a.astype(np.float32)) for a in image_arrays]
+                self.n_image = len(image_arrays[0])
+                dr.eval(self.image)
+
+    def colors(self, residual, idx: mi.UInt32) -> list[mi.Float]:
+        """C_init + freedom x R at the samples ``idx``."""
+        w = dr.gather(mi.Float, self.free, idx)
+        return [c + w * r for c, r in zip(_take(self.c, idx), residual.eval(*_take(self.p, idx)))]
+
+
+def _distribution_term(problem: _Problem, colors, rng, cfg: TextureConfig) -> mi.Float:
+    pidx = _indices(rng.choice(problem.n_pr, min(cfg.pr_batch, problem.n_pr), replace=False))
+    return distribution_loss(_to_loss_space(colors, cfg.space), _take(problem.pr_loss_space, pidx),
+                             cfg.sigma, cfg.kde_queries)
+
+
+def _gradient_term(problem: _Problem, residual, idx: mi.UInt32, p: list[mi.Float]) -> mi.Float:
+    """L_grad: central differences of C_init + freedom x R along the tangents against the frozen ones."""
+    w = dr.gather(mi.Float, problem.free, idx)
+    g_new, g_ori = [], []
+    for k in range(problem.k_dirs):
+        t = _take(problem.frames[k], idx)
+        plus = residual.eval(*[a + problem.h * d for a, d in zip(p, t)])
+        minus = residual.eval(*[a - problem.h * d for a, d in zip(p, t)])
+        g0 = _take(problem.g0[k], idx)
+        g_ori += g0
+        g_new += [g + w * (rp - rm) * problem.inv_2h for g, rp, rm in zip(g0, plus, minus)]
+    return gradient_loss(g_new, g_ori, problem.gamma)
+
+
+def _boundary_term(problem: _Problem, residual, rng, cfg: TextureConfig) -> mi.Float:
+    band = problem.band
+    bidx = rng.choice(len(band), min(cfg.boundary_batch, len(band)), replace=False)
+    sel, bsel = _indices(band[bidx]), _indices(bidx)
+    return boundary_loss(problem.colors(residual, sel), _take(problem.band_c, bsel),
+                         dr.gather(mi.Float, problem.band_w, bsel))
+
+
+def _image_term(problem: _Problem, residual, rng, cfg: TextureConfig) -> mi.Float:
+    """L_image: the colour field's albedo (and PBR) passes at the target pixels, i.e. the field at their hits."""
+    iidx = _indices(rng.choice(problem.n_image, min(cfg.image_batch, problem.n_image), replace=False))
+    i_p, i_c, i_t = (_take(a, iidx) for a in (problem.image[0], problem.image[1], problem.image[3]))
+    i_w = dr.gather(mi.Float, problem.image[2], iidx)
+    shown = [c + i_w * r for c, r in zip(i_c, residual.eval(*i_p))]
+    return boundary_loss(shown, i_t, mi.Float(1.0))
+
+
+def _loss_terms(problem: _Problem, residual, rng, cfg: TextureConfig) -> dict[str, mi.Float]:
+    """One step's enabled loss terms on fresh batches (drawn in a fixed order: runs repeat per seed)."""
+    n, b = problem.n, min(cfg.batch, problem.n)
+    idx = _indices(rng.choice(n, b, replace=False) if b < n else np.arange(n))
+    p = _take(problem.p, idx)
+    w = dr.gather(mi.Float, problem.free, idx)
+    # One field evaluation per point group: slicing a joint drjit.nn output with
+    # gathers breaks its backward pass in Dr.Jit 1.5 ("dirty variable").
+    colors = [c + w * r for c, r in zip(_take(problem.c, idx), residual.eval(*p))]
+    terms = {}
+    if cfg.w_distribution > 0:
+        terms["distribution"] = _distribution_term(problem, colors, rng, cfg)
+    if cfg.theta_grad > 0:
+        terms["grad"] = _gradient_term(problem, residual, idx, p)
+    if cfg.theta_boundary > 0 and len(problem.band) > 0:
+        terms["boundary"] = _boundary_term(problem, residual, rng, cfg)
+    if problem.image is not None:
+        terms["image"] = _image_term(problem, residual, rng, cfg)
+    return terms
+
+
+def _optimise(problem: _Problem, residual, cfg: TextureConfig) -> tuple[dict[str, list[float]], bool]:
+    """Adam on the residual field's parameters; the loss history and whether Ctrl-C stopped it
+    (the field keeps what it learnt so far; the caller reports it)."""
+    opt = dr.opt.Adam(lr=cfg.lr)
+    residual.register(opt)
+    rng = np.random.default_rng(cfg.seed)
+    weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary,
+               "image": cfg.theta_image}
+    history: dict[str, list[float]] = {"iteration": [], "total": [], **{key: [] for key in weights}}
+    # a bar on a terminal only (disable=None: quiet when stderr is a log)
+    bar = tqdm(range(cfg.iterations), disable=None if cfg.progress else True, desc="texture", leave=False)
+    interrupted = False
+    try:
+        with ctrl_c_stops() as stop:
+            for it in bar:
+                if stop:
+                    interrupted = True
+                    break
+                terms = _loss_terms(problem, residual, rng, cfg)
+                total = sum(weights[k] * v for k, v in terms.items())
+                dr.backward(total)
+                opt.step()
+                residual.pull(opt)
+                if it % cfg.log_every == 0 or it == cfg.iterations - 1:
+                    history["iteration"].append(it)
+                    history["total"].append(float(total[0]))
+                    for key in weights:
+                        history[key].append(float(terms[key][0]) if key in terms else 0.0)
+                    bar.set_postfix(loss=f"{history['total'][-1]:.4g}")
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    return history, interrupted
+
+
 def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=None,
                       config: TextureConfig | None = None, freedom=None, image=None,
                       **overrides) -> HarmonizationResult:
@@ -343,118 +468,26 @@ def harmonize_texture(new_points, new_colors, pr_points, pr_colors, new_normals=
         new_points, new_colors, pr_points, pr_colors, new_normals, freedom, image, cfg)
     pr_out = np.array(pr_colors, copy=True)
     start = time.perf_counter()
-    n, channels = c_new.shape
 
-    # ---------------------------------------------------------- region geometry
+    # the region's scales: sample spacing (the finite-difference step), seam band, residual box
     lo, hi = p_new.min(axis=0), p_new.max(axis=0)
     diag = float(np.linalg.norm(hi - lo)) or 1.0
     tree_new = cKDTree(p_new)
-    spacing = float(np.mean(tree_new.query(p_new, k=2)[0][:, 1])) if n > 1 else diag * 1e-2
+    spacing = float(np.mean(tree_new.query(p_new, k=2)[0][:, 1])) if len(p_new) > 1 else diag * 1e-2
     h = cfg.h_rel * max(spacing, 1e-6 * diag)
-    delta = cfg.delta_rel * diag
     pad = 0.05 * diag + 2 * h
-    residual_box = (lo - pad, hi + pad)
-
     frames, grad_ori = _frozen_gradients(p_new, c_new, normals, h, spacing, tree_new)
-    k_dirs = frames.shape[1]
     rms = float(np.sqrt(np.mean(np.square(grad_ori))))
     gamma = cfg.gamma_scale * (rms if rms > 0 else 1.0 / diag)
-    # Data-dependent constants enter the kernels as opaque values, not literals, so that a new
-    # edit reuses the compiled kernels instead of recompiling them.
-    h_op, inv_2h, gamma_op = (dr.opaque(mi.Float, x) for x in (h, 1.0 / (2 * h), gamma))
-    band, band_w, band_target = _seam_band(p_new, c_new, p_pr, c_pr, free, delta)
-    use_boundary = cfg.theta_boundary > 0 and len(band) > 0
+    band = _seam_band(p_new, c_new, p_pr, c_pr, free, cfg.delta_rel * diag)
 
-    # ----------------------------------------------------------- optimisation
-    if cfg.field == "grid":
-        residual = GridField(*residual_box, channels)
-    else:
-        residual = HashGridField(*residual_box, channels, seed=cfg.seed)
-    opt = dr.opt.Adam(lr=cfg.lr)
-    residual.register(opt)
-    # Everything per sample lives on the device once; a step uploads only index arrays.
-    # (Kernels bake in the alignment of every input buffer, so fresh uploads per step
-    # would multiply kernel variants and recompilations.)
-    with dr.suspend_grad():
-        pr_loss_space = _to_loss_space(_floats(c_pr), cfg.space)
-        dev_p, dev_c = _floats(p_new), _floats(c_new)
-        dev_free = mi.Float(free.astype(np.float32))
-        dev_frames = [_floats(frames[:, k]) for k in range(k_dirs)]
-        dev_g0 = [_floats(grad_ori[:, k]) for k in range(k_dirs)]
-        dev_band_c, dev_band_w = _floats(band_target), mi.Float(band_w.astype(np.float32))
-        dr.eval(pr_loss_space, dev_p, dev_c, dev_free, dev_frames, dev_g0, dev_band_c, dev_band_w)
-        use_image = cfg.theta_image > 0 and image_arrays is not None
-        if use_image:
-            dev_image = [_floats(a) if a.ndim == 2 else mi.Float(a.astype(np.float32)) for a in image_arrays]
-            dr.eval(dev_image)
-    rng = np.random.default_rng(cfg.seed)
-    b = min(cfg.batch, n)
-    history: dict[str, list[float]] = {"iteration": [], "total": [], "distribution": [], "grad": [], "boundary": [],
-                                       "image": []}
-    # a bar on a terminal only (disable=None: quiet when stderr is a log)
-    bar = tqdm(range(cfg.iterations), disable=None if cfg.progress else True, desc="texture", leave=False)
-    interrupted = False
-    try:
-        with ctrl_c_stops() as stop:
-            for it in bar:
-                if stop:
-                    interrupted = True
-                    break
-                idx = _indices(rng.choice(n, b, replace=False) if b < n else np.arange(n))
-                p = _take(dev_p, idx)
-                w = dr.gather(mi.Float, dev_free, idx)
-                # One field evaluation per point group: slicing a joint drjit.nn output with
-                # gathers breaks its backward pass in Dr.Jit 1.5 ("dirty variable").
-                colors = [c + w * r for c, r in zip(_take(dev_c, idx), residual.eval(*p))]
-                terms = {}
-                if cfg.w_distribution > 0:
-                    pidx = _indices(rng.choice(len(c_pr), min(cfg.pr_batch, len(c_pr)), replace=False))
-                    terms["distribution"] = distribution_loss(_to_loss_space(colors, cfg.space), _take(pr_loss_space, pidx),
-                                                              cfg.sigma, cfg.kde_queries)
-                if cfg.theta_grad > 0:
-                    g_new, g_ori = [], []
-                    for k in range(k_dirs):
-                        t = _take(dev_frames[k], idx)
-                        plus = residual.eval(*[a + h_op * d for a, d in zip(p, t)])
-                        minus = residual.eval(*[a - h_op * d for a, d in zip(p, t)])
-                        g0 = _take(dev_g0[k], idx)
-                        g_ori += g0
-                        g_new += [g + w * (rp - rm) * inv_2h for g, rp, rm in zip(g0, plus, minus)]
-                    terms["grad"] = gradient_loss(g_new, g_ori, gamma_op)
-                if use_boundary:
-                    bidx = rng.choice(len(band), min(cfg.boundary_batch, len(band)), replace=False)
-                    sel, bsel = _indices(band[bidx]), _indices(bidx)
-                    w_band = dr.gather(mi.Float, dev_free, sel)
-                    c_band = [c + w_band * r for c, r in zip(_take(dev_c, sel), residual.eval(*_take(dev_p, sel)))]
-                    terms["boundary"] = boundary_loss(c_band, _take(dev_band_c, bsel), dr.gather(mi.Float, dev_band_w, bsel))
-                if use_image:
-                    # the colour field's albedo (and PBR) passes at the target pixels: the field at their hits
-                    iidx = _indices(rng.choice(len(image_arrays[0]), min(cfg.image_batch, len(image_arrays[0])),
-                                               replace=False))
-                    i_p, i_c, i_t = (_take(a, iidx) for a in (dev_image[0], dev_image[1], dev_image[3]))
-                    i_w = dr.gather(mi.Float, dev_image[2], iidx)
-                    shown = [c + i_w * r for c, r in zip(i_c, residual.eval(*i_p))]
-                    terms["image"] = boundary_loss(shown, i_t, mi.Float(1.0))
-                weights = {"distribution": cfg.w_distribution, "grad": cfg.theta_grad, "boundary": cfg.theta_boundary,
-                           "image": cfg.theta_image}
-                total = sum(weights[k] * v for k, v in terms.items())
-                dr.backward(total)
-                opt.step()
-                residual.pull(opt)
-
-                if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-                    history["iteration"].append(it)
-                    history["total"].append(float(total[0]))
-                    for key in ("distribution", "grad", "boundary", "image"):
-                        history[key].append(float(terms[key][0]) if key in terms else 0.0)
-                    bar.set_postfix(loss=f"{history['total'][-1]:.4g}")
-    except KeyboardInterrupt:       # keep what the field has learnt so far; the caller reports it
-        interrupted = True
-    finally:
-        bar.close()
+    channels = c_new.shape[1]
+    residual = (GridField(lo - pad, hi + pad, channels) if cfg.field == "grid"
+                else HashGridField(lo - pad, hi + pad, channels, seed=cfg.seed))
+    problem = _Problem(p_new, c_new, p_pr, c_pr, free, frames, grad_ori, *band, image_arrays, h, gamma, cfg)
+    history, interrupted = _optimise(problem, residual, cfg)
 
     out = np.clip(c_new + free[:, None] * residual.eval_numpy(p_new), 0.0, 1.0)  # float64, like the inputs
     return HarmonizationResult(colors=out, preserved_colors=pr_out, residual=residual, history=history,
                                seconds=time.perf_counter() - start, config=cfg, interrupted=interrupted,
                                _base=(p_new, c_new, spacing, tree_new))
-

@@ -248,6 +248,29 @@ def test_procedural_errors():
         ProceduralBackend().result(off, cube)
 
 
+def test_procedural_config_is_typed_frozen_and_merged_once():
+    from dataclasses import FrozenInstanceError
+
+    ProceduralConfig = BP.ProceduralConfig
+    spec = EditSpec(mesh="x", camera=CAMERA, operation="replace", fusion={"size": 0.15, "point": [0, 0, 1]},
+                    editor=Backend("procedural", {"blend": 0.02}), lifter=Backend("procedural", {"blend": 0.02}))
+    cfg = ProceduralConfig.of(spec)
+    assert cfg.kind == "cone"                     # a replace's default part
+    assert cfg.size == 0.15 and cfg.blend == 0.02 and cfg.point == (0.0, 0.0, 1.0)
+    assert cfg.radius is None and cfg.resolution == 96 and cfg.spp == 16
+    assert ProceduralConfig.of(EditSpec(mesh="x", camera=CAMERA)).kind == "cylinder"
+    with pytest.raises(FrozenInstanceError):
+        cfg.size = 0.3
+    assert set(BP.PARAMETERS) == {f for f in ProceduralConfig.__dataclass_fields__}
+    assert "size=0.15" in repr(cfg)
+    for bad, message in (({"resolution": 8}, "resolution must lie"), ({"resolution": 96.5}, "whole number"),
+                         ({"mismatch": 0.5}, "mismatch must lie"), ({"point": [1, 2]}, "3-vector"),
+                         ({"direction": [0, 0, 0]}, "non-zero"), ({"depth": -1}, "depth must lie"),
+                         ({"size": "big"}, "size must be a number")):
+        with pytest.raises(SpecError, match=message):
+            ProceduralConfig.parse(bad, spec.operation)
+
+
 def test_unknown_backend_names_list_the_choices():
     with pytest.raises(SpecError, match="choose one of procedural, files, command, flux_kontext"):
         make_editor(Backend("photoshop"))

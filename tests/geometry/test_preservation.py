@@ -251,8 +251,7 @@ def demo_run(tmp_path_factory):
 
 
 def test_pipeline_preserves_every_far_face_in_ply_and_glb(demo_run):
-    from cm_mitsuba.texture.bake import load_glb_back
-    from cm_mitsuba.io.files import load_mesh
+    from cm_mitsuba.io.files import load_glb_parts, load_mesh
     from cm_mitsuba.texture.regions import corner_uv
 
     out, result = demo_run
@@ -276,7 +275,7 @@ def test_pipeline_preserves_every_far_face_in_ply_and_glb(demo_run):
     assert stage["output"] == "blend" and stage["original_faces_verbatim"] > 0.9 * len(f)
 
     # fused.glb, read back by glTF rules: float32 positions and UVs of the preserved material
-    preserved = load_glb_back(out / "fused.glb")["preserved"]
+    preserved = load_glb_parts(out / "fused.glb")["preserved"]
     f32 = lambda a: np.asarray(a, np.float32).astype(np.float64)  # noqa: E731
     match32, corner = verbatim_faces(f32(preserved.vertices), preserved.faces, f32(cube.vertices), cube.faces)
     far_raw = np.isin(np.arange(len(cube.faces)), _raw_faces(cube, v, f, far))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cm_mitsuba.mesh import objects
-from cm_mitsuba.texture.bake import pbr_factors
+from cm_mitsuba.texture.export import pbr_factors
 from cm_mitsuba.io.glb import glb_problems, khronos_report
 from cm_mitsuba.io.files import write_mesh
 

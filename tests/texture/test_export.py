@@ -13,8 +13,10 @@ from cm_mitsuba.mesh import objects
 from cm_mitsuba.edit import shapes as procedural
 from cm_mitsuba.geometry.boolean import boolean_merge
 from cm_mitsuba.mesh.checks import clean_mesh
-from cm_mitsuba.texture.bake import bake_new_region, export_glb, load_glb_back, render_glb
-from cm_mitsuba.io.files import load_mesh, read_image
+from cm_mitsuba.texture.bake import bake_new_region
+from cm_mitsuba.texture.export import export_glb
+from cm_mitsuba.io.files import load_glb_parts, load_mesh, read_image
+from cm_mitsuba.render.passes import render_glb
 from cm_mitsuba.mesh.objects import TexturedMesh
 from cm_mitsuba.texture.regions import (GREY, TextureDataError, corner_uv, sample_texture, texture_regions,
                                         transfer_colors)
@@ -143,7 +145,7 @@ def test_export_round_trip(cube_union, tmp_path):
         assert "baseColorTexture" in pbr and "metallicRoughnessTexture" in pbr
     assert {img["mimeType"] for img in gltf["images"]} == {"image/png"}
 
-    back = load_glb_back(out.path)
+    back = load_glb_parts(out.path)
     pres, new = back["preserved"], back["new"]
     # Preserved: texels bit-identical, factors kept, geometry and UVs of every corner as before.
     assert np.array_equal(_u8(pres.texture), _u8(cube.texture))
@@ -220,7 +222,7 @@ def test_source_texture_bit_depths(tmp_path, kind):
     assert len(reg.new_faces) == 3 * n_split > 0 and len(reg.preserved_faces) == len(mesh.faces) - n_split
     baked = bake_new_region(v, f[reg.new_faces], lambda p: transfer_colors(p, mesh), 32, 2)
     out = export_glb(tmp_path / "o.glb", v, f, reg, mesh, baked.uv, baked.image)
-    glb = _u8(load_glb_back(out.path)["preserved"].texture)
+    glb = _u8(load_glb_parts(out.path)["preserved"].texture)
     rgb = np.repeat(pixels, 3, axis=2) if channels == 1 else pixels[..., :3]
     if kind in ("gray8", "rgba8"):
         assert np.array_equal(glb, rgb) and not out.quantised            # alpha dropped, RGB exact
@@ -244,7 +246,7 @@ def test_vertex_color_and_constant_sources(tmp_path):
     reg = texture_regions(v, f, painted)
     baked = bake_new_region(v, f[reg.new_faces], lambda p: transfer_colors(p, painted), 64, 2)
     out = export_glb(tmp_path / "vc.glb", v, f, reg, painted, baked.uv, baked.image, bake_size=128)
-    pres = load_glb_back(out.path)["preserved"]
+    pres = load_glb_parts(out.path)["preserved"]
     # The preserved part was baked from its vertex colours (roughness/metallic in the texture).
     got = sample_texture(pres.texture, pres.uv)
     want = _linear_field(box.vertices)(pres.vertices.astype(np.float64))
@@ -255,7 +257,7 @@ def test_vertex_color_and_constant_sources(tmp_path):
 
     plain = TexturedMesh(box.vertices, box.faces, roughness=0.25, metallic=0.5)
     out = export_glb(tmp_path / "c.glb", v, f, texture_regions(v, f, plain), plain, baked.uv, baked.image)
-    parts = load_glb_back(out.path)
+    parts = load_glb_parts(out.path)
     for part in parts.values():
         # Constant roughness/metallic: exact factors and no metallic-roughness texture.
         assert (part.roughness, part.metallic) == (0.25, 0.5) and part.metallic_roughness is None
@@ -300,7 +302,7 @@ def test_spot_insertion_export(shared_meshes, tmp_path):
     assert len(reg.preserved_faces) > 0.9 * len(spot.faces) and len(reg.new_faces) > 0
     baked = bake_new_region(r.vertices, r.faces[reg.new_faces], lambda p: transfer_colors(p, spot, pbr=True), 128)
     out = export_glb(tmp_path / "spot.glb", r.vertices, r.faces, reg, spot, baked.uv, baked.image)
-    back = load_glb_back(out.path)
+    back = load_glb_parts(out.path)
     source = read_image(shared_meshes / "spot" / "spot_texture.png")[..., :3]
     assert np.array_equal(_u8(back["preserved"].texture), _u8(source))
     rows = np.arange(len(reg.preserved_faces))[:, None]
@@ -319,7 +321,7 @@ def test_avocado_patch_export(shared_meshes, tmp_path):
     field = lambda p: transfer_colors(p, avocado, pbr=True)  # noqa: E731
     baked = bake_new_region(v, f[reg.new_faces], field, 256)
     out = export_glb(tmp_path / "avocado.glb", v, f, reg, avocado, baked.uv, baked.image)
-    back = load_glb_back(out.path)
+    back = load_glb_parts(out.path)
     assert np.array_equal(_u8(back["preserved"].texture), _u8(avocado.texture))
     assert (back["preserved"].roughness, back["preserved"].metallic) == (1.0, 1.0)  # glTF defaults carried
     new = back["new"]

@@ -46,7 +46,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 from scipy import ndimage
@@ -59,20 +59,6 @@ from ...render.cameras import camera_rays
 from ...render.passes import ray_cast
 from .base import check_options, check_reference_image, reference_view
 
-PARAMETERS = {
-    "kind": "primitive to insert: cylinder, cone, sphere, box or handle (insert: cylinder, replace: cone)",
-    "direction": "3-vector from the centroid towards the edit spot (default: towards the camera)",
-    "point": "3D point, snapped to the surface, where the edit sits (overrides direction)",
-    "size": "inserted part's height over the bounding diagonal (default 0.2)",
-    "radius": "radius of the removed part (delete/replace/drag) over the diagonal (default: the largest that "
-              "removes one protrusion, see part_radius)",
-    "depth": "least cut depth below the spot (delete/replace/drag) over the diagonal (default 0.03)",
-    "blend": "fillet radius over the diagonal (default 0.03)",
-    "resolution": "marching-cubes cells along the longest axis (default 96)",
-    "spp": "samples per pixel of the edited image (default 16)",
-    "mismatch": "offset of the generated surface from the exact edit, over the diagonal (default 0; "
-                "|mismatch| <= 0.02): a generator that does not reproduce the kept surface exactly",
-}
 NEW_SURFACE_FRAC = 0.01   # M_e vertices farther than this (x diagonal) from M_o are new surface
 STRIPE_FRAC = 0.025       # stripe period on the new surface (x diagonal)
 HUE_SHIFT_DEG = 60.0
@@ -114,64 +100,123 @@ class ProceduralResult:
 # Parameters
 # ----------------------------------------------------------------------------------------
 
-def _vector(name: str, value) -> np.ndarray:
+def _vector(name: str, value) -> tuple[float, float, float] | None:
+    if value is None:
+        return None
     try:
         v = np.asarray(value, np.float64).reshape(3)
     except (TypeError, ValueError):
         raise SpecError(f"{name} must be a 3-vector [x, y, z], got {value!r}") from None
     if not np.isfinite(v).all() or (name == "direction" and not np.linalg.norm(v) > 0):
         raise SpecError(f"{name} must be a finite{' non-zero' if name == 'direction' else ''} 3-vector, got {value!r}")
-    return v
+    return tuple(float(x) for x in v)
 
 
-def _fraction(params: dict, name: str, default: float, hi: float, zero: bool = False) -> float:
+def _number(name: str, value, kind=float):
     try:
-        value = float(params.get(name, default))
+        number = kind(value)
     except (TypeError, ValueError):
-        raise SpecError(f"{name} must be a number, got {params[name]!r}") from None
+        raise SpecError(f"{name} must be a number, got {value!r}") from None
+    if kind is int and number != value:
+        raise SpecError(f"{name} must be a whole number, got {value!r}")
+    return number
+
+
+def _fraction(name: str, value, hi: float, zero: bool = False) -> float:
+    value = _number(name, value)
     if not (0 <= value if zero else 0 < value) or not value <= hi:
         raise SpecError(f"{name} must lie in {'[' if zero else '('}0, {hi}] (a fraction of the bounding diagonal), "
                         f"got {value}")
     return value
 
 
-def _mismatch(value) -> float:
-    try:
-        m = float(value)
-    except (TypeError, ValueError):
-        raise SpecError(f"mismatch must be a number, got {value!r}") from None
-    if not abs(m) <= P.MAX_OFFSET_FRAC:
-        raise SpecError(f"mismatch must lie in [-{P.MAX_OFFSET_FRAC}, {P.MAX_OFFSET_FRAC}] (a fraction of the "
-                        f"bounding diagonal), got {m}")
-    return m
+def _doc(text: str):
+    return field(metadata={"doc": text})
 
 
-def edit_parameters(spec: EditSpec, own: dict | None = None) -> dict:
-    """The procedural edit's parameters: ``spec.fusion`` keys of :data:`PARAMETERS`, then the
-    options of ``spec.editor`` / ``spec.lifter`` where they name ``'procedural'``, then ``own``;
-    two sources giving one key different values is a :class:`SpecError`."""
-    merged: dict = {k: v for k, v in spec.fusion.procedural.items() if k in PARAMETERS}
-    sources = [b.options for b in (spec.editor, spec.lifter) if b.name == "procedural"] + [own or {}]
-    for options in sources:
-        for key, value in check_options("procedural", options, PARAMETERS).items():
-            if key in merged and json.dumps(merged[key]) != json.dumps(value):
-                raise SpecError(f"procedural option {key!r} is {merged[key]!r} in one place and {value!r} in another; "
-                                "the editor and lifter must describe the same edit")
-            merged[key] = value
-    kind_default = "cone" if spec.operation is Operation.REPLACE else "cylinder"
-    out = {"kind": str(merged.get("kind", kind_default)),
-           "size": _fraction(merged, "size", 0.2, 1.0),
-           "radius": _fraction(merged, "radius", 0.15, 0.5) if "radius" in merged else None,
-           "mismatch": _mismatch(merged.get("mismatch", 0.0)),
-           "depth": _fraction(merged, "depth", 0.03, 0.5, zero=True), "blend": _fraction(merged, "blend", 0.03, 0.2),
-           "resolution": int(merged.get("resolution", 96)), "spp": int(merged.get("spp", 16)),
-           "direction": None if merged.get("direction") is None else _vector("direction", merged["direction"]),
-           "point": None if merged.get("point") is None else _vector("point", merged["point"])}
-    if out["kind"] not in P.KINDS:
-        raise SpecError(f"kind {out['kind']!r} is not one of {', '.join(P.KINDS)}")
-    if not 16 <= out["resolution"] <= 512 or out["spp"] < 1:
-        raise SpecError("resolution must lie in [16, 512] and spp be >= 1")
-    return out
+@dataclass(frozen=True)
+class ProceduralConfig:
+    """The procedural edit's parameters (lengths as fractions of M_o's bounding diagonal), checked.
+
+    ===========  ====================================================================
+    kind         primitive to insert: cylinder, cone, sphere, box or handle
+                 (default: cone for a replace, else cylinder)
+    direction    3-vector from the centroid towards the edit spot (default: towards the camera)
+    point        3D point, snapped to the surface, where the edit sits (overrides direction)
+    size         the inserted part's height (default 0.2)
+    radius       radius of the removed part (delete/replace/drag); default: the largest that
+                 removes one protrusion (:func:`part_radius`; 0.15 for a drag)
+    depth        least cut depth below the spot (delete/replace/drag) (default 0.03)
+    blend        fillet radius (default 0.03)
+    resolution   marching-cubes cells along the longest axis, 16-512 (default 96)
+    spp          samples per pixel of the edited image (default 16)
+    mismatch     offset of the generated surface from the exact edit, |mismatch| <= 0.02
+                 (default 0): a generator that does not reproduce the kept surface exactly
+    ===========  ====================================================================
+
+    From JSON (:meth:`parse`): ``spec.fusion``'s procedural keys and the options of the
+    ``procedural`` editor/lifter (:meth:`of`).
+    """
+
+    kind: str = _doc("primitive to insert: cylinder, cone, sphere, box or handle (insert: cylinder, replace: cone)")
+    direction: tuple[float, float, float] | None = _doc(
+        "3-vector from the centroid towards the edit spot (default: towards the camera)")
+    point: tuple[float, float, float] | None = _doc(
+        "3D point, snapped to the surface, where the edit sits (overrides direction)")
+    size: float = _doc("inserted part's height over the bounding diagonal (default 0.2)")
+    radius: float | None = _doc("radius of the removed part (delete/replace/drag) over the diagonal (default: the "
+                                "largest that removes one protrusion, see part_radius)")
+    depth: float = _doc("least cut depth below the spot (delete/replace/drag) over the diagonal (default 0.03)")
+    blend: float = _doc("fillet radius over the diagonal (default 0.03)")
+    resolution: int = _doc("marching-cubes cells along the longest axis (default 96)")
+    spp: int = _doc("samples per pixel of the edited image (default 16)")
+    mismatch: float = _doc("offset of the generated surface from the exact edit, over the diagonal (default 0; "
+                           "|mismatch| <= 0.02): a generator that does not reproduce the kept surface exactly")
+
+    @classmethod
+    def parse(cls, data: dict, operation: Operation) -> "ProceduralConfig":
+        """Checked parameters from JSON values (keys of :data:`PARAMETERS`; absent keys take
+        their defaults); one :class:`SpecError` naming the problem."""
+        data = check_options("procedural", data, PARAMETERS)
+        kind = str(data.get("kind", "cone" if operation is Operation.REPLACE else "cylinder"))
+        if kind not in P.KINDS:
+            raise SpecError(f"kind {kind!r} is not one of {', '.join(P.KINDS)}")
+        mismatch = _number("mismatch", data.get("mismatch", 0.0))
+        if not abs(mismatch) <= P.MAX_OFFSET_FRAC:
+            raise SpecError(f"mismatch must lie in [-{P.MAX_OFFSET_FRAC}, {P.MAX_OFFSET_FRAC}] (a fraction of the "
+                            f"bounding diagonal), got {mismatch}")
+        resolution, spp = _number("resolution", data.get("resolution", 96), int), _number("spp", data.get("spp", 16), int)
+        if not 16 <= resolution <= 512 or spp < 1:
+            raise SpecError("resolution must lie in [16, 512] and spp be >= 1")
+        return cls(kind=kind, direction=_vector("direction", data.get("direction")),
+                   point=_vector("point", data.get("point")), size=_fraction("size", data.get("size", 0.2), 1.0),
+                   radius=_fraction("radius", data["radius"], 0.5) if data.get("radius") is not None else None,
+                   depth=_fraction("depth", data.get("depth", 0.03), 0.5, zero=True),
+                   blend=_fraction("blend", data.get("blend", 0.03), 0.2), resolution=resolution, spp=spp,
+                   mismatch=mismatch)
+
+    @classmethod
+    def of(cls, spec: EditSpec, own: dict | None = None) -> "ProceduralConfig":
+        """The edit's parameters: ``spec.fusion``'s procedural keys, then the options of
+        ``spec.editor`` / ``spec.lifter`` where they name ``'procedural'``, then ``own``; two
+        sources giving one key different values is a :class:`SpecError`."""
+        merged: dict = dict(check_options("procedural", spec.fusion.procedural, PARAMETERS))
+        sources = [b.options for b in (spec.editor, spec.lifter) if b.name == "procedural"] + [own or {}]
+        for options in sources:
+            for key, value in check_options("procedural", options, PARAMETERS).items():
+                if key in merged and json.dumps(merged[key]) != json.dumps(value):
+                    raise SpecError(f"procedural option {key!r} is {merged[key]!r} in one place and {value!r} in "
+                                    "another; the editor and lifter must describe the same edit")
+                merged[key] = value
+        return cls.parse(merged, spec.operation)
+
+    def __repr__(self) -> str:
+        changed = {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+        return "ProceduralConfig(" + ", ".join(f"{k}={v!r}" for k, v in changed.items()) + ")"
+
+
+#: The procedural backend's options: name -> meaning (from :class:`ProceduralConfig`).
+PARAMETERS = {f.name: f.metadata["doc"] for f in fields(ProceduralConfig)}
 
 
 # ----------------------------------------------------------------------------------------
@@ -318,15 +363,15 @@ def _grid(v, f, pad: float, resolution: int, blend: float) -> P.DistanceGrid:
     return P.body_grid_sdf(v, f, v.min(0) - pad, v.max(0) + pad, resolution, blend)
 
 
-def _spot(v: np.ndarray, f: np.ndarray, params: dict, spec: EditSpec) -> P.SurfacePoint:
+def _spot(v: np.ndarray, f: np.ndarray, params: ProceduralConfig, spec: EditSpec) -> P.SurfacePoint:
     """Where the edit sits: ``point`` snapped, the ray along ``direction``; else, for a deletion,
     the most prominent protrusion tip facing the camera, and the camera's side otherwise."""
-    if params["point"] is not None:
-        c = closest_points(params["point"][None], v, f)
+    if params.point is not None:
+        c = closest_points(np.asarray(params.point)[None], v, f)
         closest, face, bary = c.point, c.face, c.bary
         n = (P.vertex_normals(v, f)[f[face[0]]] * bary[0][:, None]).sum(0)
         return P.SurfacePoint(closest[0], n / np.linalg.norm(n))
-    direction = params["direction"]
+    direction = params.direction
     if direction is None:
         camera = np.asarray(spec.camera.origin, np.float64)
         if spec.operation in (Operation.DELETE, Operation.REPLACE):
@@ -338,11 +383,11 @@ def _spot(v: np.ndarray, f: np.ndarray, params: dict, spec: EditSpec) -> P.Surfa
     return P.surface_point(v, f, direction=direction)
 
 
-def edit_focus(original: TexturedMesh, spec: EditSpec, params: dict) -> P.SurfacePoint | None:
+def edit_focus(original: TexturedMesh, spec: EditSpec, params: ProceduralConfig) -> P.SurfacePoint | None:
     """Where an edit of ``spec`` will sit before any camera is known (for framing one): the
     ``point`` or ``direction`` given, or a deletion's most prominent protrusion; else None."""
     v, f = welded(original)
-    if params["point"] is not None or params["direction"] is not None:
+    if params.point is not None or params.direction is not None:
         return _spot(v, f, params, spec)
     if spec.operation in (Operation.DELETE, Operation.REPLACE):
         tips = [t for t, prominence in P.protrusion_tips(v, f) if prominence >= TIP_PROMINENCE]
@@ -375,8 +420,8 @@ def _edit(original, region, reference_sdf: P.DistanceGrid, operation: Operation,
 # ----------------------------------------------------------------------------------------
 
 def _insert(v, f, params, spec, diag):
-    edit = P.insertion(v, f, params["kind"], point=_spot(v, f, params, spec), size=params["size"],
-                       blend=params["blend"], resolution=params["resolution"])
+    edit = P.insertion(v, f, params.kind, point=_spot(v, f, params, spec), size=params.size,
+                       blend=params.blend, resolution=params.resolution)
     return [edit], None
 
 
@@ -388,17 +433,17 @@ def _cut_step(v, f, body: P.DistanceGrid, cutter: P.Primitive, at, k: float) -> 
 
 def _delete(v, f, params, spec, diag, then_insert: bool = False):
     at = _spot(v, f, params, spec)
-    radius = params["radius"] * diag if params["radius"] is not None else \
-        part_radius(v, f, at.point, params["depth"] * diag)
-    cutter = part_cutter(v, f, at.point, radius, params["depth"] * diag)
-    k = params["blend"] * diag
-    extra = params["size"] * diag if then_insert else 0.0
-    body = _grid(v, f, 0.06 * diag + k + extra, params["resolution"], k)
+    radius = params.radius * diag if params.radius is not None else \
+        part_radius(v, f, at.point, params.depth * diag)
+    cutter = part_cutter(v, f, at.point, radius, params.depth * diag)
+    k = params.blend * diag
+    extra = params.size * diag if then_insert else 0.0
+    body = _grid(v, f, 0.06 * diag + k + extra, params.resolution, k)
     steps = [_cut_step(v, f, body, cutter, at, k)]
     if then_insert:
         cut = steps[0]
         base = P.SurfacePoint(cutter.origin.copy(), cutter.rotation[:, 2].copy())
-        prim = P.place_primitive(params["kind"], *cut.reference, base, params["size"] * diag)
+        prim = P.place_primitive(params.kind, *cut.reference, base, params.size * diag)
         sdf = cut.reference_sdf.union(prim, k)
         steps.append(_edit(cut.reference, prim.mesh(), sdf, Operation.INSERT, base, prim, k))
     return steps, None
@@ -413,8 +458,8 @@ def _drag(v, f, params, spec, diag):
     pixels = np.array([[a.start, a.end] for a in spec.arrows], np.float64).reshape(-1, 2)
     origins, directions = camera_rays(view, pixels)
     hits, valid = ray_cast(v, f, origins, directions)
-    r = (params["radius"] if params["radius"] is not None else 0.15) * diag
-    depth, k = params["depth"] * diag, params["blend"] * diag
+    r = (params.radius if params.radius is not None else 0.15) * diag
+    depth, k = params.depth * diag, params.blend * diag
     moves = []
     for i, arrow in enumerate(spec.arrows):
         if not valid[2 * i]:
@@ -430,7 +475,7 @@ def _drag(v, f, params, spec, diag):
         target = part_cutter(v, f, end, r, depth)
         rot = minimal_rotation(source.rotation[:, 2], target.rotation[:, 2])
         moves.append((source, target, rot))
-    body = _grid(v, f, 0.06 * diag + k + max(s.height for s, _, _ in moves), params["resolution"], k)
+    body = _grid(v, f, 0.06 * diag + k + max(s.height for s, _, _ in moves), params.resolution, k)
     points = body.points()
     field, original, steps, carried = body, (v, f), [], []
     for source, target, rot in moves:
@@ -468,19 +513,19 @@ _STEPS = {Operation.INSERT: _insert, Operation.DELETE: _delete, Operation.REPLAC
 _CACHE: OrderedDict[str, ProceduralResult] = OrderedDict()
 
 
-def _key(original: TexturedMesh, spec: EditSpec, params: dict) -> str:
+def _key(original: TexturedMesh, spec: EditSpec, params: ProceduralConfig) -> str:
     h = hashlib.blake2b(digest_size=20)
     for a in (original.vertices, original.faces, original.uv, original.uv_faces, original.texture,
               original.vertex_colors):
         h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
-    h.update(json.dumps({"params": params, "operation": spec.operation, "seed": spec.seed,
+    h.update(json.dumps({"params": asdict(params), "operation": spec.operation, "seed": spec.seed,
                          "arrows": [[a.start, a.end] for a in spec.arrows], "camera": vars(spec.camera)},
                         sort_keys=True, default=lambda x: np.asarray(x).tolist()).encode())
     return h.hexdigest()
 
 
-def build(original: TexturedMesh, spec: EditSpec, params: dict) -> ProceduralResult:
-    """The procedural M_e for ``original`` and ``spec`` (parameters from :func:`edit_parameters`),
+def build(original: TexturedMesh, spec: EditSpec, params: ProceduralConfig) -> ProceduralResult:
+    """The procedural M_e for ``original`` and ``spec`` (parameters from :meth:`ProceduralConfig.of`),
     cached so that the editor and the lifter see the same build."""
     key = _key(original, spec, params)
     if key in _CACHE:
@@ -489,8 +534,8 @@ def build(original: TexturedMesh, spec: EditSpec, params: dict) -> ProceduralRes
     v, f = welded(original)
     diag = P.bounding_diagonal(v)
     steps, colour_points = _STEPS[spec.operation](v, f, params, spec, diag)
-    if params["mismatch"]:
-        steps[-1] = P.mismatched(steps[-1], params["mismatch"], "offset")
+    if params.mismatch:
+        steps[-1] = P.mismatched(steps[-1], params.mismatch, "offset")
     ev, ef = steps[-1].reference
     # ---- colours: M_o's on kept surface, shifted and striped on new surface ------------
     distance = closest_points(ev, v, f).distance
@@ -511,7 +556,7 @@ def build(original: TexturedMesh, spec: EditSpec, params: dict) -> ProceduralRes
 class ProceduralBackend:
     """The procedural editor *and* lifter (one class: both roles read the same cached build).
 
-    Options (also read from ``spec.fusion``): see :data:`PARAMETERS`.  After ``edit`` or
+    Options (also read from ``spec.fusion``): :class:`ProceduralConfig`.  After ``edit`` or
     ``lift``, :attr:`ground_truth` holds the :class:`ProceduralResult` used.
     """
 
@@ -524,12 +569,12 @@ class ProceduralBackend:
 
     def result(self, spec: EditSpec, original: TexturedMesh) -> ProceduralResult:
         """The (cached) build for this mesh and spec; also stored as :attr:`ground_truth`."""
-        self.ground_truth = build(original, spec, edit_parameters(spec, self.options))
+        self.ground_truth = build(original, spec, ProceduralConfig.of(spec, self.options))
         return self.ground_truth
 
     def focus(self, spec: EditSpec, original: TexturedMesh) -> P.SurfacePoint | None:
         """Where the edit will sit, for framing a reference camera the spec leaves open."""
-        return edit_focus(original, spec, edit_parameters(spec, self.options))
+        return edit_focus(original, spec, ProceduralConfig.of(spec, self.options))
 
     def edit(self, image: np.ndarray, spec: EditSpec, original: TexturedMesh,
              mask: np.ndarray | None = None) -> np.ndarray:
@@ -539,7 +584,7 @@ class ProceduralBackend:
             from ...io.color import to_srgb
             from ...render.passes import mitsuba_mesh, render_pbr
 
-            spp = edit_parameters(spec, self.options)["spp"]
+            spp = ProceduralConfig.of(spec, self.options).spp
             if spec.object:     # the edit as it looks in its scene: M_e in place of the object
                 result.image = to_srgb(_render_in_scene(spec, result.reference, spp))
             else:
