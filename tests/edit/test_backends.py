@@ -263,9 +263,10 @@ def test_procedural_config_is_typed_frozen_and_merged_once():
         cfg.size = 0.3
     assert set(BP.PARAMETERS) == {f for f in ProceduralConfig.__dataclass_fields__}
     assert "size=0.15" in repr(cfg)
-    for bad, message in (({"resolution": 8}, "resolution must lie"), ({"resolution": 96.5}, "whole number"),
-                         ({"mismatch": 0.5}, "mismatch must lie"), ({"point": [1, 2]}, "3-vector"),
-                         ({"direction": [0, 0, 0]}, "non-zero"), ({"depth": -1}, "depth must lie"),
+    for bad, message in (({"resolution": 8}, "resolution must lie"), ({"resolution": 96.5}, "resolution must be an integer"),
+                         ({"mismatch": 0.5}, "mismatch must lie"), ({"point": [1, 2]}, "point must have 3 entries"),
+                         ({"direction": [0, 0, 0]}, "non-zero"), ({"kind": "pyramid"}, "kind 'pyramid'"),
+                         ({"colour": "red"}, "allowed: blend"), ({"depth": -1}, "depth must lie"),
                          ({"size": "big"}, "size must be a number")):
         with pytest.raises(SpecError, match=message):
             ProceduralConfig.parse(bad, spec.operation)

@@ -46,7 +46,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 from scipy import ndimage
@@ -54,6 +54,7 @@ from scipy import ndimage
 from .. import shapes as P
 from ...mesh.core import closest_points, unique_rows
 from ...mesh.objects import TexturedMesh
+from ...config import typed_config
 from ...spec import EditSpec, Operation, SpecError
 from ...render.cameras import camera_rays
 from ...render.passes import ray_cast
@@ -100,38 +101,14 @@ class ProceduralResult:
 # Parameters
 # ----------------------------------------------------------------------------------------
 
-def _vector(name: str, value) -> tuple[float, float, float] | None:
-    if value is None:
-        return None
-    try:
-        v = np.asarray(value, np.float64).reshape(3)
-    except (TypeError, ValueError):
-        raise SpecError(f"{name} must be a 3-vector [x, y, z], got {value!r}") from None
-    if not np.isfinite(v).all() or (name == "direction" and not np.linalg.norm(v) > 0):
-        raise SpecError(f"{name} must be a finite{' non-zero' if name == 'direction' else ''} 3-vector, got {value!r}")
-    return tuple(float(x) for x in v)
+def _doc(default, text: str):
+    return field(default=default, metadata={"doc": text})
 
 
-def _number(name: str, value, kind=float):
-    try:
-        number = kind(value)
-    except (TypeError, ValueError):
-        raise SpecError(f"{name} must be a number, got {value!r}") from None
-    if kind is int and number != value:
-        raise SpecError(f"{name} must be a whole number, got {value!r}")
-    return number
-
-
-def _fraction(name: str, value, hi: float, zero: bool = False) -> float:
-    value = _number(name, value)
+def _check_fraction(name: str, value: float, hi: float, zero: bool = False) -> None:
     if not (0 <= value if zero else 0 < value) or not value <= hi:
-        raise SpecError(f"{name} must lie in {'[' if zero else '('}0, {hi}] (a fraction of the bounding diagonal), "
-                        f"got {value}")
-    return value
-
-
-def _doc(text: str):
-    return field(metadata={"doc": text})
+        raise ValueError(f"{name} must lie in {'[' if zero else '('}0, {hi}] (a fraction of the bounding diagonal), "
+                         f"got {value}")
 
 
 @dataclass(frozen=True)
@@ -154,46 +131,55 @@ class ProceduralConfig:
                  (default 0): a generator that does not reproduce the kept surface exactly
     ===========  ====================================================================
 
-    From JSON (:meth:`parse`): ``spec.fusion``'s procedural keys and the options of the
-    ``procedural`` editor/lifter (:meth:`of`).
+    Read from JSON by the package's one parser (:func:`~cm_mitsuba.config.typed_config`):
+    ``spec.fusion``'s procedural keys merged with the options of the ``procedural`` editor and
+    lifter (:meth:`of`).
     """
 
-    kind: str = _doc("primitive to insert: cylinder, cone, sphere, box or handle (insert: cylinder, replace: cone)")
+    kind: str | None = _doc(None, "primitive to insert: cylinder, cone, sphere, box or handle "
+                                  "(insert: cylinder, replace: cone)")
     direction: tuple[float, float, float] | None = _doc(
-        "3-vector from the centroid towards the edit spot (default: towards the camera)")
+        None, "3-vector from the centroid towards the edit spot (default: towards the camera)")
     point: tuple[float, float, float] | None = _doc(
-        "3D point, snapped to the surface, where the edit sits (overrides direction)")
-    size: float = _doc("inserted part's height over the bounding diagonal (default 0.2)")
-    radius: float | None = _doc("radius of the removed part (delete/replace/drag) over the diagonal (default: the "
-                                "largest that removes one protrusion, see part_radius)")
-    depth: float = _doc("least cut depth below the spot (delete/replace/drag) over the diagonal (default 0.03)")
-    blend: float = _doc("fillet radius over the diagonal (default 0.03)")
-    resolution: int = _doc("marching-cubes cells along the longest axis (default 96)")
-    spp: int = _doc("samples per pixel of the edited image (default 16)")
-    mismatch: float = _doc("offset of the generated surface from the exact edit, over the diagonal (default 0; "
-                           "|mismatch| <= 0.02): a generator that does not reproduce the kept surface exactly")
+        None, "3D point, snapped to the surface, where the edit sits (overrides direction)")
+    size: float = _doc(0.2, "inserted part's height over the bounding diagonal (default 0.2)")
+    radius: float | None = _doc(None, "radius of the removed part (delete/replace/drag) over the diagonal "
+                                      "(default: the largest that removes one protrusion, see part_radius)")
+    depth: float = _doc(0.03, "least cut depth below the spot (delete/replace/drag) over the diagonal (default 0.03)")
+    blend: float = _doc(0.03, "fillet radius over the diagonal (default 0.03)")
+    resolution: int = _doc(96, "marching-cubes cells along the longest axis (default 96)")
+    spp: int = _doc(16, "samples per pixel of the edited image (default 16)")
+    mismatch: float = _doc(0.0, "offset of the generated surface from the exact edit, over the diagonal "
+                                "(default 0; |mismatch| <= 0.02): a generator that does not reproduce the "
+                                "kept surface exactly")
+
+    def __post_init__(self):
+        if self.kind is not None and self.kind not in P.KINDS:
+            raise ValueError(f"kind {self.kind!r} is not one of {', '.join(P.KINDS)}")
+        for name in ("direction", "point"):
+            v = getattr(self, name)
+            if v is not None and (not np.isfinite(v).all() or (name == "direction" and not np.linalg.norm(v) > 0)):
+                raise ValueError(f"{name} must be a finite{' non-zero' if name == 'direction' else ''} 3-vector, "
+                                 f"got {list(v)}")
+        _check_fraction("size", self.size, 1.0)
+        if self.radius is not None:
+            _check_fraction("radius", self.radius, 0.5)
+        _check_fraction("depth", self.depth, 0.5, zero=True)
+        _check_fraction("blend", self.blend, 0.2)
+        if not abs(self.mismatch) <= P.MAX_OFFSET_FRAC:
+            raise ValueError(f"mismatch must lie in [-{P.MAX_OFFSET_FRAC}, {P.MAX_OFFSET_FRAC}] (a fraction of the "
+                             f"bounding diagonal), got {self.mismatch}")
+        if not 16 <= self.resolution <= 512 or self.spp < 1:
+            raise ValueError("resolution must lie in [16, 512] and spp be >= 1")
 
     @classmethod
     def parse(cls, data: dict, operation: Operation) -> "ProceduralConfig":
-        """Checked parameters from JSON values (keys of :data:`PARAMETERS`; absent keys take
-        their defaults); one :class:`SpecError` naming the problem."""
-        data = check_options("procedural", data, PARAMETERS)
-        kind = str(data.get("kind", "cone" if operation is Operation.REPLACE else "cylinder"))
-        if kind not in P.KINDS:
-            raise SpecError(f"kind {kind!r} is not one of {', '.join(P.KINDS)}")
-        mismatch = _number("mismatch", data.get("mismatch", 0.0))
-        if not abs(mismatch) <= P.MAX_OFFSET_FRAC:
-            raise SpecError(f"mismatch must lie in [-{P.MAX_OFFSET_FRAC}, {P.MAX_OFFSET_FRAC}] (a fraction of the "
-                            f"bounding diagonal), got {mismatch}")
-        resolution, spp = _number("resolution", data.get("resolution", 96), int), _number("spp", data.get("spp", 16), int)
-        if not 16 <= resolution <= 512 or spp < 1:
-            raise SpecError("resolution must lie in [16, 512] and spp be >= 1")
-        return cls(kind=kind, direction=_vector("direction", data.get("direction")),
-                   point=_vector("point", data.get("point")), size=_fraction("size", data.get("size", 0.2), 1.0),
-                   radius=_fraction("radius", data["radius"], 0.5) if data.get("radius") is not None else None,
-                   depth=_fraction("depth", data.get("depth", 0.03), 0.5, zero=True),
-                   blend=_fraction("blend", data.get("blend", 0.03), 0.2), resolution=resolution, spp=spp,
-                   mismatch=mismatch)
+        """Checked parameters from JSON values (absent keys take their defaults; ``kind``
+        defaults by ``operation``); one :class:`SpecError` naming the problem."""
+        config = typed_config(cls, data, "procedural")
+        if config.kind is None:
+            config = replace(config, kind="cone" if operation is Operation.REPLACE else "cylinder")
+        return config
 
     @classmethod
     def of(cls, spec: EditSpec, own: dict | None = None) -> "ProceduralConfig":
@@ -211,8 +197,8 @@ class ProceduralConfig:
         return cls.parse(merged, spec.operation)
 
     def __repr__(self) -> str:
-        changed = {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
-        return "ProceduralConfig(" + ", ".join(f"{k}={v!r}" for k, v in changed.items()) + ")"
+        given = {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+        return "ProceduralConfig(" + ", ".join(f"{k}={v!r}" for k, v in given.items()) + ")"
 
 
 #: The procedural backend's options: name -> meaning (from :class:`ProceduralConfig`).
