@@ -329,14 +329,14 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
     # Only nodes near the band can move its level set; the rest stay at 0, which also keeps
     # both distance queries short.
     reach = ramp + 3.0 * float(grid.voxel_size.max())
-    d_free = cKDTree(free_points).query(nodes, distance_upper_bound=reach)[0]
+    d_free = cKDTree(free_points).query(nodes, distance_upper_bound=reach, workers=-1)[0]
     weight = np.zeros(len(nodes))
     near = np.isfinite(d_free)
     if len(frozen_points) and near.any():
         lo, hi = nodes[near].min(axis=0) - reach - ramp, nodes[near].max(axis=0) + reach + ramp
         frozen_points = frozen_points[np.all((frozen_points > lo) & (frozen_points < hi), axis=1)]
     if len(frozen_points):
-        d_frozen = cKDTree(frozen_points).query(nodes[near], distance_upper_bound=reach + ramp)[0]
+        d_frozen = cKDTree(frozen_points).query(nodes[near], distance_upper_bound=reach + ramp, workers=-1)[0]
     else:
         d_frozen = np.full(int(near.sum()), np.inf)
     weight[near] = freedom(d_free[near], d_frozen, ramp)
@@ -910,7 +910,13 @@ def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference
     from .metrics import band_faces, band_figures, dihedral_angles
 
     diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
-    angles = dihedral_angles(vertices, faces)
+    # An edge whose midpoint is within the radius has both its faces' centroids within the radius
+    # plus the longest edge: the angles are taken on those faces only (the same angles, a fraction
+    # of the work on a large mesh).
+    tri = vertices[faces]
+    longest = float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()) if len(faces) else 0.0
+    around = faces[within(tri.mean(axis=1), boolean.seam_points, 0.02 * diag + longest)]
+    angles = dihedral_angles(vertices, around)
     near = within(vertices[angles.edges].mean(axis=1), boolean.seam_points, 0.02 * diag)
     ref = (np.asarray(reference[0], np.float64), np.asarray(reference[1], np.int64))
     figures = band_figures(vertices, faces, band_faces(vertices, faces, boolean.seam_points, eps1),
