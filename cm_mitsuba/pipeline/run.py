@@ -119,7 +119,6 @@ class Plan:
     editor: object
     lifter: object
     inputs: tuple[Path, ...]
-    procedural: object = None       # the procedural backend's ProceduralConfig, when it runs
 
     def __repr__(self) -> str:
         return f"Plan(editor={type(self.editor).__name__}, lifter={type(self.lifter).__name__}, inputs={len(self.inputs)})"
@@ -156,14 +155,15 @@ def check_spec(spec: EditSpec, out: str | Path | None = None, fast: bool = False
     unknown = sorted(set(spec.fusion.procedural) - set(PARAMETERS))
     if unknown:
         raise SpecError(f"unknown fusion option(s) {unknown}; allowed: {', '.join(sorted({*FUSION_KEYS, *PARAMETERS}))}")
-    procedural = ProceduralConfig.of(spec) if "procedural" in (spec.editor.name, spec.lifter.name) else None
+    if "procedural" in (spec.editor.name, spec.lifter.name):
+        ProceduralConfig.of(spec)   # its parameters checked before anything runs
     fusion = spec.fusion.with_defaults("geometry", _FAST_GEOMETRY).with_defaults("texture", _FAST_TEXTURE) \
         if fast else spec.fusion    # --fast lowers the settings the spec leaves at their defaults
     geometry = replace(fusion.geometry, progress=progress, seed=spec.seed)
     texture = replace(fusion.texture, progress=progress, seed=spec.seed)
     if out is not None:
         check_output_folder(out, inputs, OUTPUTS)
-    return Plan(geometry, texture, editor, lifter, tuple(inputs), procedural)
+    return Plan(geometry, texture, editor, lifter, tuple(inputs))
 
 
 _FAST_GEOMETRY = {"iterations": 150, "image_size": 64, "grid_resolution": 48, "views": 6}

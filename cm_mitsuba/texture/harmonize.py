@@ -348,9 +348,9 @@ def _distribution_term(problem: _Problem, colors, rng, cfg: TextureConfig) -> mi
                              cfg.sigma, cfg.kde_queries)
 
 
-def _gradient_term(problem: _Problem, residual, idx: mi.UInt32, p: list[mi.Float]) -> mi.Float:
-    """L_grad: central differences of C_init + freedom x R along the tangents against the frozen ones."""
-    w = dr.gather(mi.Float, problem.free, idx)
+def _gradient_term(problem: _Problem, residual, idx: mi.UInt32, p: list[mi.Float], w: mi.Float) -> mi.Float:
+    """L_grad: central differences of C_init + freedom x R along the tangents against the frozen
+    ones, at the batch's points ``p`` with freedom ``w``."""
     g_new, g_ori = [], []
     for k in range(problem.k_dirs):
         t = _take(problem.frames[k], idx)
@@ -392,7 +392,7 @@ def _loss_terms(problem: _Problem, residual, rng, cfg: TextureConfig) -> dict[st
     if cfg.w_distribution > 0:
         terms["distribution"] = _distribution_term(problem, colors, rng, cfg)
     if cfg.theta_grad > 0:
-        terms["grad"] = _gradient_term(problem, residual, idx, p)
+        terms["grad"] = _gradient_term(problem, residual, idx, p, w)
     if cfg.theta_boundary > 0 and len(problem.band) > 0:
         terms["boundary"] = _boundary_term(problem, residual, rng, cfg)
     if problem.image is not None:

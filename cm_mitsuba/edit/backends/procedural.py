@@ -186,7 +186,7 @@ class ProceduralConfig:
         """The edit's parameters: ``spec.fusion``'s procedural keys, then the options of
         ``spec.editor`` / ``spec.lifter`` where they name ``'procedural'``, then ``own``; two
         sources giving one key different values is a :class:`SpecError`."""
-        merged: dict = dict(check_options("procedural", spec.fusion.procedural, PARAMETERS))
+        merged: dict = dict(spec.fusion.procedural)     # unknown keys: typed_config names them
         sources = [b.options for b in (spec.editor, spec.lifter) if b.name == "procedural"] + [own or {}]
         for options in sources:
             for key, value in check_options("procedural", options, PARAMETERS).items():
