@@ -234,22 +234,62 @@ def freedom(d_free: np.ndarray, d_frozen: np.ndarray, ramp: float) -> np.ndarray
     return np.clip((d_frozen - d_free) / ramp, 0.0, 1.0)
 
 
-def laplacian_energy(values: mi.TensorXf, shape: tuple[int, int, int], weight: mi.Float) -> mi.Float:
-    """Mean weighted squared 6-neighbour Laplacian of the grid (interior nodes), L_smooth.
+@dataclass(frozen=True)
+class BandNodes:
+    """The grid nodes free to move (freedom > 0), where L_smooth and L_eikonal are evaluated: every
+    other node's term is weighted 0, and over the whole grid the two losses took two thirds of an
+    iteration on the built-in case.
+
+    ============ =============================================================
+    index        storage indices of the free nodes (L_eikonal)
+    weight       their freedom
+    positions    their world positions
+    inner        the free nodes off the box's faces (the Laplacian's stencil fits)
+    inner_weight their freedom
+    total        the sum of every node's freedom (both losses' normaliser)
+    ============ =============================================================
+    """
+
+    index: mi.UInt32
+    weight: mi.Float
+    positions: mi.Point3f
+    inner: mi.UInt32
+    inner_weight: mi.Float
+    total: mi.Float
+
+    @classmethod
+    def of(cls, grid: SDFGrid, node_free: np.ndarray) -> "BandNodes":
+        rz, ry, rx = grid.shape
+        w = np.asarray(node_free, np.float64).reshape(-1)
+        z, y, x = np.unravel_index(np.arange(len(w)), (rz, ry, rx))
+        on_face = (x == 0) | (x == rx - 1) | (y == 0) | (y == ry - 1) | (z == 0) | (z == rz - 1)
+        free, inner = np.flatnonzero(w > 0), np.flatnonzero((w > 0) & ~on_face)
+        nodes = np.array(grid.node_positions().numpy(), np.float64).T[free]
+        with dr.suspend_grad():
+            out = cls(mi.UInt32(free.astype(np.uint32)), mi.Float(w[free].astype(np.float32)),
+                      mi.Point3f(*(np.ascontiguousarray(nodes[:, k], np.float32) for k in range(3))),
+                      mi.UInt32(inner.astype(np.uint32)), mi.Float(w[inner].astype(np.float32)),
+                      dr.opaque(mi.Float, max(float(w.astype(np.float32).sum()), 1.0)))
+            dr.eval(out.index, out.weight, out.positions, out.inner, out.inner_weight)
+        return out
+
+    def __repr__(self) -> str:
+        return f"BandNodes(free={dr.width(self.index)}, inner={dr.width(self.inner)})"
+
+
+def laplacian_energy(values: mi.TensorXf, shape: tuple[int, int, int], nodes: BandNodes) -> mi.Float:
+    """Mean weighted squared 6-neighbour Laplacian of the grid at the free interior nodes, L_smooth.
 
     Besides smoothness this damps the node checkerboard, which one-voxel central
     differences (the normals) cannot see and so would let grow unchecked.
     """
     rz, ry, rx = shape
-    idx = dr.arange(mi.UInt32, rx * ry * rz)
-    x, y, z = idx % rx, (idx // rx) % ry, idx // (rx * ry)
-    inner = (x > 0) & (x < rx - 1) & (y > 0) & (y < ry - 1) & (z > 0) & (z < rz - 1)
-    data = values.array
-    lap = -6.0 * data
+    data, idx = values.array, nodes.inner
+    lap = -6.0 * dr.gather(mi.Float, data, idx)
     for off in (1, rx, rx * ry):
-        lap += dr.gather(mi.Float, data, dr.select(inner, idx + off, idx))
-        lap += dr.gather(mi.Float, data, dr.select(inner, idx - off, idx))
-    return dr.sum(dr.select(inner, weight * dr.square(lap), 0.0)) / dr.maximum(dr.sum(weight), 1.0)
+        lap += dr.gather(mi.Float, data, idx + off)
+        lap += dr.gather(mi.Float, data, idx - off)
+    return dr.sum(nodes.inner_weight * dr.square(lap)) / nodes.total
 
 
 def optimisation_vertices(boolean: BooleanResult, regions: IntersectionRegions) -> np.ndarray:
@@ -598,6 +638,7 @@ def _optimise(grid: SDFGrid, node_free: mi.Float, targets: list[ViewTargets], re
     depth_tol = max(0.5 * regions.eps0, 4 * voxel)
     best_loss, best_values = math.inf, grid.to_numpy()
     initial = mi.TensorXf(best_values)
+    nodes = BandNodes.of(grid, node_free.numpy())
     losses: list[float] = []
     bar = _progress(cfg)
     interrupted = False
@@ -613,8 +654,8 @@ def _optimise(grid: SDFGrid, node_free: mi.Float, targets: list[ViewTargets], re
                 n_hat, cov, depth = aov["normal"], aov["coverage"][:, :, 0], aov["depth"][:, :, 0]
                 l_poisson = poisson_normal_loss(n_hat, cov, depth, *tgt[k], depth_tol)
                 grid.values = params["grid"]
-                l_smooth = smoothness_loss(grid, initial, node_free)
-                l_eik = eikonal_band_loss(grid, node_free)
+                l_smooth = smoothness_loss(grid, initial, nodes)
+                l_eik = eikonal_band_loss(grid, nodes)
                 loss = l_poisson + cfg.smooth_weight * l_smooth + cfg.eikonal_weight * l_eik
                 dr.backward(loss)
                 # Adam normalises gradient magnitudes, so the fade-out must scale the *step*.
@@ -726,18 +767,18 @@ def poisson_normal_loss(n_hat: mi.TensorXf, coverage: mi.TensorXf, depth: mi.Ten
     return dr.sum(w * dr.sum(dr.square(diff), axis=-1)) / dr.maximum(dr.sum(w.array), 1.0)
 
 
-def smoothness_loss(grid: SDFGrid, initial: mi.TensorXf, node_free: mi.Float) -> mi.Float:
+def smoothness_loss(grid: SDFGrid, initial: mi.TensorXf, nodes: BandNodes) -> mi.Float:
     """L_smooth: the Laplacian energy of the change from the warm start, in voxel units. On the
     change, not on the field: the field's own Laplacian is large at the seam's fillet and along
     medial ridges, and smoothing it flattened the fillet and pulled the band off M_e (the loss
     started 40x above L_poisson); on the change it still damps noise and the node checkerboard."""
-    return laplacian_energy(grid.values - initial, grid.shape, node_free) / float(grid.voxel_size.min()) ** 2
+    return laplacian_energy(grid.values - initial, grid.shape, nodes) / float(grid.voxel_size.min()) ** 2
 
 
-def eikonal_band_loss(grid: SDFGrid, node_free: mi.Float) -> mi.Float:
-    """L_eikonal: (|∇f| − 1)² averaged over the band's nodes."""
-    g = dr.norm(grid.gradient(grid.node_positions()))
-    return dr.sum(node_free * dr.square(g - 1.0)) / dr.maximum(dr.sum(node_free), 1.0)
+def eikonal_band_loss(grid: SDFGrid, nodes: BandNodes) -> mi.Float:
+    """L_eikonal: (|∇f| − 1)² averaged over the band's nodes, weighted by their freedom."""
+    g = dr.norm(grid.gradient(nodes.positions))
+    return dr.sum(nodes.weight * dr.square(g - 1.0)) / nodes.total
 
 
 def _mean_normal(vertices: np.ndarray, faces: np.ndarray, face_mask: np.ndarray) -> np.ndarray:
