@@ -215,7 +215,8 @@ class SDFGrid:
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, resolution: int | Sequence[int],
                   bbox: tuple[Sequence[float], Sequence[float]] | None = None, margin: float = 0.1,
                   band: float = 4.0) -> SDFGrid:
-        """Signed distances (libigl, fast winding-number sign, negative inside) of a triangle mesh.
+        """Signed distances (negative inside) of a triangle mesh: exact distances, the sign from the
+        fast winding number (:class:`MeshDistance`).
 
         ``bbox`` is ``(bbox_min, bbox_max)``; when None it is the mesh's bounds
         grown on every side by ``margin`` times their largest extent. The mesh
@@ -314,28 +315,63 @@ def narrow_band_distance(v: np.ndarray, f: np.ndarray, axes: Sequence[np.ndarray
     picks = [np.unique(np.r_[np.arange(0, n, coarse), n - 1]) for n in res]
     coarse_axes = [np.asarray(axes[a])[picks[a]] for a in range(3)]
     cpts = np.stack(np.meshgrid(*coarse_axes, indexing="ij"), -1).reshape(-1, 3)
-    cvals = signed_distance(v, f, cpts, sign).reshape([len(p) for p in picks])
+    distance = MeshDistance(v, f, sign)
+    cvals = distance(cpts).reshape([len(p) for p in picks])
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     estimate = RegularGridInterpolator(coarse_axes, cvals)(pts)
     err = 0.5 * coarse * float(np.linalg.norm(np.broadcast_to(np.asarray(spacing, np.float64), (3,))))
     near = np.abs(estimate) < band + err
     values = estimate - np.sign(estimate) * err if conservative else estimate
-    values[near] = signed_distance(v, f, pts[near], sign)
+    values[near] = distance(pts[near])
     return values.reshape(res)
 
 
-def signed_distance(v: np.ndarray, f: np.ndarray, points: np.ndarray, sign: str = "winding") -> np.ndarray:
-    """(N,) signed distance (negative inside) from ``points`` to a triangle mesh (libigl); the sign
-    from the fast winding number (``"winding"``) or the pseudonormal (``"pseudonormal"``, exact for
-    a closed, clean mesh)."""
-    import igl
+class MeshDistance:
+    """Signed distance (negative inside) from points to one triangle mesh, for many queries.
 
-    if len(points) == 0:
-        return np.zeros(0)
-    kind = {"winding": igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER,
-            "pseudonormal": igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL}[sign]
-    return igl.signed_distance(np.ascontiguousarray(points, np.float64), np.asarray(v, np.float64),
-                               np.asarray(f, np.int64), sign_type=kind)[0]
+    ``sign="winding"``: the exact distance from libigl's AABB tree and the sign from its fast
+    winding number (robust to small defects), both trees built once here. libigl's own
+    ``signed_distance`` with that sign rebuilds both per call (0.3 s at 100k faces) and its
+    distances are not the point-mesh distance (~0.1 % off on a closed 100k-face mesh, the signs
+    the same; ~0 instead of 1 at the centre of an open hemisphere, libigl 2.6.3). ``sign="pseudonormal"``: libigl's ``signed_distance`` with the pseudonormal
+    sign (exact for a closed, clean mesh), one call per query.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, sign: str = "winding"):
+        import igl
+
+        if sign not in ("winding", "pseudonormal"):
+            raise ValueError(f"sign must be 'winding' or 'pseudonormal', got {sign!r}")
+        self.vertices = np.ascontiguousarray(vertices, np.float64)
+        self.faces = np.ascontiguousarray(faces, np.int64)
+        self.sign = sign
+        if sign == "winding":
+            self._tree, self._winding = igl.AABB(), igl.FastWindingNumberBVH()
+            self._tree.init(self.vertices, self.faces)
+            self._winding.init(self.vertices, self.faces)
+
+    def __repr__(self) -> str:
+        return f"MeshDistance(faces={len(self.faces)}, sign={self.sign!r})"
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        import igl
+
+        p = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+        if len(p) == 0:
+            return np.zeros(0)
+        if self.sign == "pseudonormal":
+            return igl.signed_distance(p, self.vertices, self.faces,
+                                       sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)[0]
+        distance = np.sqrt(np.maximum(self._tree.squared_distance(self.vertices, self.faces, p)[0], 0.0))
+        # |w|, as libigl's own: inside an inside-out mesh is negative too
+        return np.where(np.abs(self._winding.winding_number(p)) < 0.5, distance, -distance)
+
+
+def signed_distance(v: np.ndarray, f: np.ndarray, points: np.ndarray, sign: str = "winding") -> np.ndarray:
+    """(N,) signed distance (negative inside) from ``points`` to a triangle mesh: one
+    :class:`MeshDistance` query (sign from the fast winding number, ``"winding"``, or the
+    pseudonormal, ``"pseudonormal"``)."""
+    return MeshDistance(v, f, sign)(points)
 
 
 def _resolution(resolution: int | Sequence[int]) -> tuple[int, int, int]:

@@ -34,6 +34,7 @@ from ..errors import InvalidResult, ctrl_c_stops
 from ..mesh.core import Surface, checked_arrays, isin, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
+from .metrics import COINCIDENT
 from ..render.passes import render_mesh_passes
 from ..mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
 from ..fields.sdfgrid import SDFGrid
@@ -304,12 +305,6 @@ def optimisation_vertices(boolean: BooleanResult, regions: IntersectionRegions) 
     new_surface[boolean.faces[boolean.face_source != ORIGINAL].ravel()] = True
     new_surface &= boolean.vertex_source != ORIGINAL
     return regions.t_opt | (new_surface & regions.t_in)
-
-
-#: Where the reference lies within this (x the Boolean's diagonal) of the Boolean's surface it
-#: keeps that shape, and the band is put back on the Boolean's surface there (see settle,
-#: coincident_original).
-COINCIDENT = 0.002
 
 
 def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.ndarray], among: np.ndarray,
@@ -596,16 +591,18 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     if regions is None:
         regions = intersection_regions(vt, ft, ve, fe, boolean.seam_points, eps0=_default_eps0(boolean, cfg),
                                        eps1=cfg.eps1)
-    free = optimisation_vertices(boolean, regions)
-    if cfg.keep_coincident:
-        free &= ~coincident_original(boolean, (ve, fe), free, 0.3 * regions.eps1)
+    opt = optimisation_vertices(boolean, regions)
+    free = opt & ~coincident_original(boolean, (ve, fe), opt, 0.3 * regions.eps1) if cfg.keep_coincident else opt
     if not free.any():
         raise ValueError("blend_geometry: the optimisation region M_t^opt is empty; increase eps1")
-    free_faces = free[ft].all(axis=1)
     target_edge = cfg.target_edge or band_edge_length(vt, ft, regions, ve, fe)
 
     grid, box, node_free = _band_grid((vt, ft), (ve, fe), free, regions, target_edge, cfg)
-    targets = _supervision((vt, ft), (ve, fe), free, free_faces, regions, cfg)
+    # mask^opt is M_t^opt's (the paper's), the frozen coincident faces included: Γ's boundary is then
+    # M_t^opt's edge, where M_e has rejoined M_o. Cut at the frozen faces, it sat on the fillet's
+    # foot, where n_e and n_t differ, and n_p bent the fillet back toward the Boolean's crease: the
+    # optimisation then moved away from M_e and lost to its own warm start (finding 27).
+    targets = _supervision((vt, ft), (ve, fe), opt, opt[ft].all(axis=1), regions, cfg)
     binder = _Binder(boolean, (ve, fe), free, regions, grid, box, targets, target_edge, cfg, start)
     timings = {"setup": time.perf_counter() - start}
     loop_start = time.perf_counter()

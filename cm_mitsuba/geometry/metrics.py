@@ -194,10 +194,7 @@ def boundary_step(vertices: np.ndarray, faces: np.ndarray, band_vertex_mask: np.
     area_n = _face_normals(v, f, unit=False)
 
     def one_sided(vertex: np.ndarray, use: np.ndarray) -> np.ndarray:
-        n = np.zeros_like(v)
-        for c in range(3):
-            np.add.at(n, f[use, c], area_n[use])
-        n = n[vertex]
+        n = _vertex_normals(v, f[use], area_n[use])[vertex]
         none = np.linalg.norm(n, axis=1) == 0
         n[none] = _vertex_normals(v, f, area_n)[vertex[none]]
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
@@ -208,10 +205,9 @@ def boundary_step(vertices: np.ndarray, faces: np.ndarray, band_vertex_mask: np.
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray, area_n: np.ndarray) -> np.ndarray:
-    n = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(n, f[:, c], area_n)
-    return n
+    """Sum (V,3) of the faces' ``area_n`` at each vertex (one bincount per axis: np.add.at is 7x slower)."""
+    corners, weights = f.ravel(), np.repeat(area_n, 3, axis=0)
+    return np.stack([np.bincount(corners, weights[:, a], len(v)) for a in range(3)], axis=1)
 
 
 # ----------------------------------------------------------------------------

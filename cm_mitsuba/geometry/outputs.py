@@ -1,6 +1,7 @@
 """Outputs of geometry blending: fused meshes, per-view supervision images, loss curve, seam report."""
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,18 @@ def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendR
                           views: int | None = None) -> dict:
     """Write fused.{ply,obj,glb}, boolean.ply, band.npy, per-view images, loss_curve.png, geometry.json."""
     out = Path(out)
+    # matplotlib's first import and draw take ~1 s, mostly while the meshes are written and the
+    # report computed (numpy, which lets the thread run): drawn beside them, not after
+    with ThreadPoolExecutor(1) as pool:
+        curve = pool.submit(write_loss_curve, out / "loss_curve.png", blend.losses) if blend.losses else None
+        report = _written_outputs(out, boolean, blend, reference, original, views)
+        if curve is not None:
+            report["files"].append(str(curve.result()))
+    write_json(out / "geometry.json", report)
+    return report
+
+
+def _written_outputs(out: Path, boolean: BooleanResult, blend: BlendResult, reference, original, views) -> dict:
     files = [write_mesh(out / f"fused.{ext}", blend.vertices, blend.faces) for ext in ("ply", "obj", "glb")]
     files.append(write_mesh(out / "boolean.ply", boolean.vertices, boolean.faces))
     files.append(write_npy(out / "band.npy", blend.band_mask))
@@ -92,11 +105,8 @@ def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendR
                   "n_hat": normal_to_rgb(n_hat, cov), "mask": t.mask_opt.astype(np.float32)}
         for name, img in images.items():
             files.append(write_image(out / "views" / f"view{k}_{name}.png", img))
-    if blend.losses:
-        files.append(write_loss_curve(out / "loss_curve.png", blend.losses))
     report = geometry_report(boolean, blend, reference, original)
     report["files"] = [str(f) for f in files]
-    files.append(write_json(out / "geometry.json", report))
     return report
 
 

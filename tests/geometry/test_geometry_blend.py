@@ -294,3 +294,21 @@ def test_a_warm_start_whose_band_broke_is_bound_to_the_exact_field(monkeypatch):
 
     fuse(exact_rebind=False)
     assert all(name == "SDFGrid" for name, _ in calls)
+
+
+
+def test_poisson_targets_take_the_reference_shape_inside_the_mask():
+    """Γ's boundary is M_t^opt's edge, where M_e has rejoined M_o: inside mask^opt the target n_p
+    is M_e's normal map, not pulled back toward the Boolean's. (With the mask cut at the faces
+    frozen where M_e lies on M_o, it sat on the fillet's foot: 0.12 of the Boolean's deviation
+    here, and on real meshes the optimisation moved away from M_e, finding 27.)"""
+    edit = procedural.builtin_case("sphere_cylinder_insert")
+    _, blend = fuse_geometry(edit.original, edit.region, edit.reference, edit.operation,
+                             GeometryConfig(iterations=0, image_size=64, progress=False))
+    to_target = to_boolean = 0.0
+    for t in blend.targets:
+        inside = t.mask_opt & t.weight
+        to_target += float(np.square(t.n_e - t.n_p).sum(-1)[inside].mean())
+        to_boolean += float(np.square(t.n_e - t.n_t).sum(-1)[inside].mean())
+    assert to_boolean > 0.1                          # M_e and the Boolean do differ in the mask
+    assert to_target < 0.06 * to_boolean             # measured 0.029

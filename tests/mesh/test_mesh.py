@@ -73,3 +73,26 @@ def test_isin_matches_numpy():
     test[:100] = values.ravel()[:100]
     for v, t in [(values, test), (values, test[:0]), (values[:0], test), (np.arange(10) - 5, np.array([-3, 4, 99]))]:
         assert np.array_equal(isin(v, t), np.isin(v, t))
+
+
+def test_manifold_vertices_answers_like_libigl():
+    from cm_mitsuba.mesh.checks import manifold_vertices
+
+    rng = np.random.default_rng(6)
+    seen = set()
+    for _ in range(1500):    # random face soups: bowties, fans, open fans, non-manifold edges
+        n = int(rng.integers(3, 9))
+        f = rng.integers(0, n, size=(int(rng.integers(1, 10)), 3))
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+        if len(f):
+            ours = manifold_vertices(f, n)
+            theirs = np.ones(n, bool)
+            theirs[:f.max() + 1] = igl.is_vertex_manifold(f)
+            theirs |= np.bincount(f.ravel(), minlength=n) == 0
+            assert np.array_equal(ours, theirs), f.tolist()
+            seen.add(bool(ours.all()))
+    assert seen == {True, False}
+    sphere = trimesh.creation.icosphere(3)
+    assert manifold_vertices(sphere.faces, len(sphere.vertices) + 2).all()      # unused vertices count as fine
+    bowtie = np.array([[0, 1, 2], [0, 3, 4]])
+    assert manifold_vertices(bowtie, 5).tolist() == [False, True, True, True, True]

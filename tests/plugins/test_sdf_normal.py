@@ -104,6 +104,36 @@ def test_from_mesh_signed_distance():
     assert local.to_numpy().min() < 0 < local.to_numpy().max()  # a box cutting through the surface
 
 
+
+def test_mesh_distance_is_the_point_mesh_distance_with_the_winding_sign():
+    import igl
+    import trimesh
+
+    from cm_mitsuba.fields.sdfgrid import MeshDistance, signed_distance
+
+    ball = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(ball.vertices, np.float64), np.asarray(ball.faces, np.int64)
+    p = np.random.default_rng(0).uniform(-1.5, 1.5, (3000, 3))
+    exact = np.sqrt(igl.point_mesh_squared_distance(p, v, f)[0])
+    r = np.linalg.norm(p, axis=1)
+    inside, outside = r < 0.9, r > 1.05      # clear of the faceted surface
+    for faces in (f, f[:, ::-1]):     # an inside-out mesh keeps its inside negative, as libigl's own sign
+        d = MeshDistance(v, faces)(p)
+        np.testing.assert_allclose(np.abs(d), exact, rtol=0, atol=1e-12)
+        assert (d[inside] < 0).all() and (d[outside] > 0).all()
+    np.testing.assert_array_equal(signed_distance(v, f, p), MeshDistance(v, f)(p))
+    pseudo = MeshDistance(v, f, "pseudonormal")(p)
+    np.testing.assert_allclose(np.abs(pseudo), exact, atol=1e-12)
+    assert (np.sign(pseudo[inside | outside]) == np.sign(MeshDistance(v, f)(p)[inside | outside])).all()
+    # an open hemisphere: still the distance to the surface (libigl 2.6.3's fast-winding-number
+    # signed_distance gives ~0 at its centre)
+    half, centre = f[v[f].mean(axis=1)[:, 2] > 0], np.zeros((1, 3))
+    assert abs(abs(MeshDistance(v, half)(centre)[0]) - np.sqrt(igl.point_mesh_squared_distance(centre, v, half)[0][0])) < 1e-12
+    assert abs(MeshDistance(v, half)(centre)[0]) > 0.99
+    with pytest.raises(ValueError, match="sign"):
+        MeshDistance(v, f, "nearest")
+
+
 def test_eikonal_loss_and_its_gradient():
     grid = SDFGrid.from_function(sphere_sdf((0.5, 0.5, 0.5), 0.3), 32)
     assert eikonal_loss(grid).numpy()[0] < 1e-3
