@@ -333,8 +333,9 @@ class MeshDistance:
     winding number (robust to small defects), both trees built once here. libigl's own
     ``signed_distance`` with that sign rebuilds both per call (0.3 s at 100k faces) and its
     distances are not the point-mesh distance (~0.1 % off on a closed 100k-face mesh, the signs
-    the same; ~0 instead of 1 at the centre of an open hemisphere, libigl 2.6.3). ``sign="pseudonormal"``: libigl's ``signed_distance`` with the pseudonormal
-    sign (exact for a closed, clean mesh), one call per query.
+    the same; ~0 instead of 1 at the centre of an open hemisphere, libigl 2.6.3).
+    ``sign="pseudonormal"``: libigl's ``signed_distance`` with the pseudonormal sign (exact for a
+    closed, clean mesh), one call per query.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, sign: str = "winding"):

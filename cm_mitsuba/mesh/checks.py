@@ -302,9 +302,8 @@ def manifold_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     candidate band and of both meshes in the report.
     """
     f = np.asarray(faces, np.int64).reshape(-1, 3)
-    out = np.ones(int(n_vertices), bool)
     if not len(f):
-        return out
+        return np.ones(int(n_vertices), bool)
     corner = f.ravel()                                  # corner 3 i + k of face i, at vertex f[i, k]
     m = int(max(f.max() + 1, n_vertices))
     # a corner's two edges, keyed (its vertex, the edge's other end): the corners of one vertex
@@ -317,8 +316,7 @@ def manifold_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     joins = coo_matrix((np.ones(int(same.sum())), (ids[:-1][same], ids[1:][same])), shape=(len(corner),) * 2)
     _, label = connected_components(joins, directed=False)
     fans = np.bincount(np.unique(corner * len(corner) + label) // len(corner), minlength=m)
-    out[: min(m, len(out))] = fans[: len(out)] <= 1
-    return out
+    return fans[: int(n_vertices)] <= 1                 # an unused vertex has no fan: manifold
 
 
 def surface_defects(vertices: np.ndarray, faces: np.ndarray, closed: bool = True) -> list[str]:
