@@ -23,6 +23,7 @@ import numpy as np
 import cm_mitsuba  # noqa: F401  (before drjit / mitsuba)
 from cm_mitsuba.io.files import load_glb_parts, load_mesh, load_object
 from cm_mitsuba.config import TextureConfig
+from cm_mitsuba.fidelity.metrics import texture_figures
 from cm_mitsuba.texture.fuse import fuse_texture
 from cm_mitsuba.texture.seam import closeup_views, render_closeups, seam_figures
 
@@ -33,6 +34,9 @@ FIGURES = (("foot_albedo_de_p95", "foot dE00 p95, albedo", False, True),
            ("seam_de_p95", "seam dE00 p95, shaded", False, True),
            ("ring_gap_added", "seam ring gap added, shaded (L*)", True, True),
            ("detail_kept", "detail kept (stage)", False, False),
+           ("part_detail_kept", "detail kept (GLB vs M_e)", False, False),
+           ("part_de_median", "part dE00 to M_e, median", False, True),
+           ("part_de_p95", "part dE00 to M_e, p95", False, True),
            ("distribution_reduction", "distribution reduction (stage)", False, False),
            ("seconds", "texture stage (s)", False, True))
 
@@ -46,7 +50,11 @@ def run_case(folder: Path, overrides: dict, out: Path, spp: int) -> dict:
                              seed=spec.get("seed", 0))
     seconds = time.perf_counter() - start
     views = closeup_views(np.load(folder / "geometry" / "seam_points.npy"), fused.vertices, fused.faces, 3, 256)
-    figures = seam_figures(render_closeups(load_glb_parts(out / "fused.glb"), original, views, spp=spp))
+    parts = load_glb_parts(out / "fused.glb")
+    figures = seam_figures(render_closeups(parts, original, views, spp=spp))
+    part = texture_figures(parts, original, reference)
+    figures.update(part_detail_kept=part["detail_kept"], part_de_median=part["part_de_median"],
+                   part_de_p95=part["part_de_p95"])
     figures.update(detail_kept=report["detail_kept"], distribution_reduction=report["distribution_reduction"],
                    seconds=seconds)
     return figures

@@ -57,6 +57,10 @@ around the seam, and texture look-ups):
 * ``on_original_de_median`` / ``_p95``: where new surface still lies on M_o, CIEDE2000
   between the new material's base colour and M_o's texture at the same points.
 * ``detail_kept``: share of M_e's lightness detail the inserted part's colours keep.
+* ``part_de_median`` / ``_p95``: on the same part (farther than 2% of the diagonal from M_o),
+  CIEDE2000 between the new material's base colour and M_e's colours at the same points: what
+  harmonisation changed of the generated part (a tint, blotches; lightness detail alone does
+  not see chroma).
 * ``gltf_problems``: the Python structural check of the GLB; ``gltf_errors`` / ``_warnings``:
   the Khronos glTF-Validator's, where Node.js is available.
 * ``niqe_before`` / ``niqe_after``: NIQE of the pipeline's close-up renders of M_o and of the
@@ -188,7 +192,8 @@ def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, refe
     from ..texture.metrics import detail_kept
 
     nan = float("nan")
-    out = {"on_original_de_median": nan, "on_original_de_p95": nan, "on_original_points": 0, "detail_kept": nan}
+    out = {"on_original_de_median": nan, "on_original_de_p95": nan, "on_original_points": 0, "detail_kept": nan,
+           "part_de_median": nan, "part_de_p95": nan}
     if "new" not in parts:
         return out
     new = parts["new"]
@@ -204,6 +209,8 @@ def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, refe
     part = d_o > 0.02 * diag
     if part.sum() >= 50 and reference.vertex_colors is not None:
         generated = _base_color_at(reference, s.points[part])
+        de = delta_e2000(lab_from_srgb(colors[part]), lab_from_srgb(generated))
+        out.update(part_de_median=float(np.median(de)), part_de_p95=float(np.percentile(de, 95)))
         try:
             out["detail_kept"] = detail_kept(s.points[part], generated, colors[part])
         except ValueError:     # the generated part has no lightness detail to keep

@@ -50,6 +50,8 @@ HEADLINE = (
     ("texture.on_original_de_median", "dE00 to M_o where on M_o, median", "high"),
     ("texture.on_original_de_p95", "dE00 to M_o where on M_o, p95", "high"),
     ("texture.detail_kept", "detail kept", "low"),
+    ("texture.part_de_median", "dE00 of the part to M_e's colours, median", "info"),
+    ("texture.part_de_p95", "dE00 of the part to M_e's colours, p95", "info"),
     ("texture.gltf_errors", "glTF validator errors", "high"),
     ("texture.gltf_warnings", "glTF validator warnings", "high"),
     ("quality.niqe_before", "NIQE before", "info"),

@@ -307,15 +307,24 @@ def optimisation_vertices(boolean: BooleanResult, regions: IntersectionRegions) 
     return regions.t_opt | (new_surface & regions.t_in)
 
 
+#: Where M_e leaves M_o by more than this share of the local edge length, M_o's faces are re-made:
+#: a frozen face beside a re-made one that follows M_e makes a step of up to that over one edge
+#: (a fifth: a kink of ~11 deg; a tenth broke the bands of finer suite meshes, finding 32).
+EDGE_STEP = 0.2
+
+
 def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.ndarray], among: np.ndarray,
                         near_seam: float, tolerance: float = COINCIDENT, rings: int = 1) -> np.ndarray:
     """Vertices of ``among`` that the band can leave as they are: M_o's own vertices (all their
     faces M_o's) farther than ``near_seam`` from V_in, on which the reference lies (within
-    ``tolerance`` x the diagonal), and so does every vertex within ``rings`` edges.
+    ``tolerance`` x the diagonal and :data:`EDGE_STEP` x the mean length of their edges), and so
+    does every vertex within ``rings`` edges.
 
     Re-made faces never reproduce M_o exactly (another tessellation of a curved surface differs in
     normal by a share of its dihedral angles: 5-10 deg on a scan), so where M_e keeps M_o's shape
     the band keeps M_o's faces; the ``rings`` margin leaves the remesher room where M_e departs.
+    The edge-relative bound matters on fine meshes: with edges of 0.3% of the diagonal, M_e
+    0.2% off M_o beside a frozen face was a 30-40 deg crease (finding 32).
     """
     vt, ft = boolean.vertices, boolean.faces
     diag = float(np.linalg.norm(vt.max(0) - vt.min(0)))
@@ -323,11 +332,15 @@ def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.
     candidate[ft[boolean.face_source != ORIGINAL].ravel()] = False
     candidate[candidate] = cKDTree(boolean.seam_points).query(vt[candidate])[0] > near_seam
     ok = ~among                                   # frozen anyway
+    a, b = unique_edges(ft).T
     idx = np.flatnonzero(candidate)
     if len(idx):
-        ok[idx] = np.sqrt(igl.point_mesh_squared_distance(vt[idx], *reference)[0]) < tolerance * diag
+        length = np.linalg.norm(vt[a] - vt[b], axis=1)
+        mean_edge = np.bincount(np.r_[a, b], np.r_[length, length], len(vt)) / np.maximum(
+            np.bincount(np.r_[a, b], minlength=len(vt)), 1)
+        gap = np.sqrt(igl.point_mesh_squared_distance(vt[idx], *reference)[0])
+        ok[idx] = gap < np.minimum(tolerance * diag, EDGE_STEP * mean_edge[idx])
     ok[among & ~candidate] = False
-    a, b = unique_edges(ft).T
     for _ in range(rings):
         bad = np.zeros(len(vt), bool)
         bad[a[~ok[b]]] = True
@@ -857,10 +870,10 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
             if blend is None:
                 continue
             blend = frame.from_unit(replace(blend, warm=None), boolean)
-            defects, score = guard.judge(blend)
+            defects, score, figures = guard.judge(blend)
             attempts.append({"settings": frame.settings_from_unit(settings), "defects": defects,
                              "refrozen": int(blend.refrozen), "iterations": blend.iterations_run,
-                             "field": blend.bound_to, "kept": False})
+                             "field": blend.bound_to, "kept": False, "figures": figures})
             if not defects:
                 valid.append((score, len(attempts) - 1, blend))
                 attempts[-1]["score"] = score
@@ -925,12 +938,12 @@ class _Guard:
         self.plain: dict | None = None
         self.seconds = 0.0
 
-    def judge(self, blend: BlendResult) -> tuple[list[str], float | None]:
-        """(why the candidate is refused, its :func:`seam_score` when it is not)."""
+    def judge(self, blend: BlendResult) -> tuple[list[str], float | None, dict]:
+        """(why the candidate is refused, its :func:`seam_score` when it is not, its :func:`seam_figures`)."""
         t0 = time.perf_counter()
         b = self.boolean
         defects = new_defects(blend.vertices, blend.faces, *self.original, embedded=(b.vertices, b.faces))
-        score = None
+        score, figures = None, {}
         if not defects:
             figure = lambda v, f: seam_figures(v, f, b, blend.regions.eps1, self.reference, self.original)  # noqa: E731
             if self.plain is None:
@@ -939,7 +952,7 @@ class _Guard:
             defects = worse_than(figures, self.plain)
             score = None if defects else seam_score(figures, self.plain)
         self.seconds += time.perf_counter() - t0
-        return defects, score
+        return defects, score, figures
 
 
 def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference, original) -> dict:

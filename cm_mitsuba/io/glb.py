@@ -3,8 +3,9 @@
 :func:`glb_problems` reads a GLB the way a loader would and lists what is wrong: header and
 chunks, buffer views and accessors inside their buffers, POSITION bounds that match the data,
 indices inside the vertex range, unit normals, attribute counts that agree, materials,
-textures and images that exist and decode, factors in [0, 1]. It needs nothing but numpy
-and Pillow.
+textures and images that exist and decode, factors in [0, 1], and constant roughness or
+metallic written as factors, not as a texture under a factor of 1 (viewers that ignore the
+texture show the factor). It needs nothing but numpy and Pillow.
 
 :func:`khronos_report` runs the reference glTF-Validator (the ``gltf-validator`` npm package)
 with Node.js when ``node`` and ``npm`` are on the PATH, installing the package once into a
@@ -74,7 +75,7 @@ def glb_problems(path: str | os.PathLike) -> list[str]:
     for m, mesh in enumerate(doc.get("meshes", [])):
         for p, prim in enumerate(mesh.get("primitives", [])):
             problems += _primitive_problems(doc, binary, prim, f"mesh {m} primitive {p}", n_materials)
-    return problems + _material_problems(doc) + _image_problems(doc, binary)
+    return problems + _material_problems(doc) + _image_problems(doc, binary) + _constant_channel_problems(doc, binary)
 
 
 def _buffer_problems(doc: dict, binary: bytes) -> list[str]:
@@ -138,6 +139,57 @@ def _material_problems(doc: dict) -> list[str]:
     for k, tex in enumerate(textures):
         if not 0 <= tex.get("source", -1) < len(images):
             problems.append(f"texture {k}: no image")
+    return problems
+
+
+def _decoded_image(doc: dict, binary: bytes, texture: int) -> np.ndarray:
+    from PIL import Image
+
+    view = doc["bufferViews"][doc["images"][doc["textures"][texture]["source"]]["bufferView"]]
+    start = view.get("byteOffset", 0)
+    return np.asarray(Image.open(io.BytesIO(binary[start:start + view["byteLength"]])).convert("RGB"))
+
+
+def _constant_channel_problems(doc: dict, binary: bytes) -> list[str]:
+    """Metallic-roughness textures holding one value, other than 1, wherever their faces sample them.
+
+    glTF multiplies G (roughness) and B (metallic) by the factors; a viewer that ignores the
+    texture shows the factors alone (a factor 1.0 over a texture of 0.6 is rough metal there), so
+    a constant channel belongs in its factor. Sampled: the texel under each face's corners and
+    centroid (TEXCOORD_0, nearest texel).
+    """
+    problems = []
+    for m, mesh in enumerate(doc.get("meshes", [])):
+        for p, prim in enumerate(mesh.get("primitives", [])):
+            try:
+                mat = doc["materials"][prim["material"]]
+                pbr = mat.get("pbrMetallicRoughness", {})
+                if "metallicRoughnessTexture" not in pbr or "TEXCOORD_0" not in prim.get("attributes", {}):
+                    continue
+                uv = _accessor(doc, binary, prim["attributes"]["TEXCOORD_0"]).astype(np.float64)
+                idx = (_accessor(doc, binary, prim["indices"]).ravel() if "indices" in prim
+                       else np.arange(len(uv))).reshape(-1, 3)
+                image = _decoded_image(doc, binary, pbr["metallicRoughnessTexture"]["index"])
+            except (KeyError, IndexError, ValueError, OSError):
+                continue        # reported by the structural checks
+            corners = uv[idx]
+            # Faces with no area in UV (a texel's point, all corners on it) are left out: the
+            # writer's charts never had them, and the texel they sit on says nothing of the rest.
+            d1, d2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+            corners = corners[np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) > 1e-12]
+            points = np.concatenate([corners.reshape(-1, 2), corners.mean(axis=1)])
+            h, w = image.shape[:2]
+            x0, y0 = np.floor(points[:, 0] * w - 0.5).astype(np.int64), np.floor(points[:, 1] * h - 0.5).astype(np.int64)
+            texel = np.concatenate([image[np.clip(y0 + dy, 0, h - 1), np.clip(x0 + dx, 0, w - 1)]
+                                    for dy in (0, 1) for dx in (0, 1)])
+            for channel, name, key in ((1, "roughness", "roughnessFactor"), (2, "metallic", "metallicFactor")):
+                values = np.unique(texel[:, channel])
+                if len(values) == 1 and values[0] != 255:
+                    value = values[0] / 255 * pbr.get(key, 1.0)
+                    problems.append(f"mesh {m} primitive {p}: material {mat.get('name', prim['material'])!r} has "
+                                    f"{name} {value:.3g} everywhere its faces sample the texture but {key} "
+                                    f"{pbr.get(key, 1.0):.3g}; write {key} {value:.3g} (viewers that ignore the "
+                                    "texture show the factor)")
     return problems
 
 

@@ -166,6 +166,56 @@ def _field_values(field, points: np.ndarray) -> np.ndarray:
     return values
 
 
+def _fill_footprints(image: np.ndarray, filled: np.ndarray, tri: np.ndarray, corners: np.ndarray, field
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The field written into every empty texel a face's corner or centroid reads bilinearly.
+
+    The rasteriser's nearest points (clipped barycentrics) are poor on needle triangles, whose
+    far corners then lay on empty texels, beyond the gutter when the needle is a chart of its
+    own: such faces read background (0: black, roughness 0). Each such texel takes the field at
+    the 3D point of a corner or centroid that reads it.
+    """
+    size = filled.shape[0]
+    points = np.concatenate([tri.reshape(-1, 2), tri.mean(axis=1)])
+    where = np.concatenate([corners.reshape(-1, 3), corners.mean(axis=1)])
+    x0, y0 = (np.floor(points[:, k] - 0.5).astype(np.int64) for k in (0, 1))
+    texel = np.concatenate([np.clip(y0 + dy, 0, size - 1) * size + np.clip(x0 + dx, 0, size - 1)
+                            for dy in (0, 1) for dx in (0, 1)])
+    source = np.tile(np.arange(len(points)), 4)
+    empty = ~filled.reshape(-1)[texel]
+    if not empty.any():
+        return image, filled
+    texel, first = np.unique(texel[empty], return_index=True)
+    image, filled = image.copy(), filled.copy()
+    image.reshape(size * size, -1)[texel] = _field_values(field, where[source[empty][first]])
+    filled.reshape(-1)[texel] = True
+    return image, filled
+
+
+def _slivers_on_their_neighbours(tri: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Texel corners (F,3,2) where faces xatlas left without a chart take a point of their nearest
+    charted face.
+
+    xatlas gives (near-)zero-area faces all three corners at the atlas' first texel, which no
+    chart covers: they sampled black base colour, and the empty texel made a constant roughness
+    read as a texture (factor 1.0 with a map, against the issue's rule). A sliver's corners move
+    to the texel centroid of the charted face whose centroid is nearest in 3D: it samples a
+    written texel of the colour next to it.
+    """
+    area = np.abs(_cross2(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    sliver = area < 1e-6          # texels²
+    if not sliver.any() or sliver.all():
+        return tri
+    from scipy.spatial import cKDTree
+
+    centroid = v[f].mean(axis=1)
+    charted = np.flatnonzero(~sliver)
+    nearest = charted[cKDTree(centroid[charted]).query(centroid[sliver])[1]]
+    out = tri.copy()
+    out[sliver] = tri[nearest].mean(axis=1, keepdims=True)
+    return out
+
+
 def bake_new_region(vertices, faces_new, field, texture_size: int = 1024, padding: int = 4,
                     max_size: int | None = None) -> BakedAtlas:
     """UV charts for the faces ``faces_new`` (xatlas) and ``field`` baked into a texture_size² atlas.
@@ -202,6 +252,8 @@ def bake_new_region(vertices, faces_new, field, texture_size: int = 1024, paddin
                 raise
             texture_size *= 2
 
+    tri = _slivers_on_their_neighbours(tri, sub_v, sub_f)
+
     # ---------------- rasterise the charts and evaluate the field ----------------
     tid, face, bary, inside = _rasterise(tri, texture_size)
     points = (bary[:, :, None] * sub_v[sub_f[face]]).sum(1)
@@ -214,6 +266,7 @@ def bake_new_region(vertices, faces_new, field, texture_size: int = 1024, paddin
     chart_mask[tid[inside]] = True
     shape = (texture_size, texture_size)
     image, filled = _dilate(image.reshape(*shape, -1), filled.reshape(shape), padding)
+    image, filled = _fill_footprints(image, filled, tri, sub_v[sub_f], field)
 
     uv = np.stack([tri[..., 0] / texture_size, 1.0 - tri[..., 1] / texture_size], axis=-1)
     return BakedAtlas(uv, image, chart_mask.reshape(shape), filled, int(charts))

@@ -312,3 +312,28 @@ def test_poisson_targets_take_the_reference_shape_inside_the_mask():
         to_boolean += float(np.square(t.n_e - t.n_t).sum(-1)[inside].mean())
     assert to_boolean > 0.1                          # M_e and the Boolean do differ in the mask
     assert to_target < 0.06 * to_boolean             # measured 0.029
+
+
+@pytest.mark.parametrize("subdivisions, frozen", [(6, False), (3, True)])
+def test_coincident_faces_stay_frozen_only_within_a_share_of_their_edge(subdivisions, frozen):
+    """M_o's faces are left as they are where M_e lies on them: within 0.2% of the diagonal and a
+    fifth of the local edge. A reference 0.15% off is within the first, so on a coarse sphere
+    (edges 4% of the diagonal) its faces stay; on a fine one (edges 0.5%) freezing them would leave
+    a step of 0.15% over one edge beside the re-made band, a 15 deg crease (finding 32), so they
+    are re-made. An exact copy keeps them on both."""
+    import trimesh
+    from cm_mitsuba.geometry.boolean import BooleanResult, ORIGINAL
+    from cm_mitsuba.spec import Operation
+
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces, np.int64)
+    boolean = BooleanResult(v, f, np.full(len(f), ORIGINAL, np.int8), np.full(len(v), ORIGINAL, np.int8),
+                            np.arange(len(v)), np.flatnonzero(v[:, 2] > 0.99), Operation.INSERT)
+    among = v[:, 2] > 0.5
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    offset = (v * (1 + 0.0015 * diag), f)
+    kept = geometry_blend.coincident_original(boolean, offset, among, near_seam=0.05)
+    same = geometry_blend.coincident_original(boolean, (v, f), among, near_seam=0.05)
+    beyond = among & (v[:, 2] < 0.9)
+    assert same[beyond].all() and not same[~among].any()
+    assert kept[beyond].all() == frozen and kept[beyond].any() == frozen

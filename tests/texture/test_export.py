@@ -330,3 +330,49 @@ def test_avocado_patch_export(shared_meshes, tmp_path):
     # The source texture has detail finer than the bake's texels: compare loosely.
     assert np.median(np.abs(got - field(centroids)[:, :3]).max(1)) < 0.05
     assert render_glb(out.path, resolution=24, spp=2).mean() > 0.02
+
+
+def test_slivers_sample_the_colour_beside_them_and_constants_stay_factors():
+    """xatlas leaves (near-)zero-area faces without a chart, all corners on the atlas' first texel:
+    they sampled the background (an error of 0.25 on this field before), and that one empty texel
+    made a constant roughness a texture with factor 1.0. They now sample their neighbour's texel."""
+    from cm_mitsuba.texture.export import pbr_factors
+
+    box = objects.rounded_box(resolution=6)
+    v, f = np.asarray(box.vertices, np.float64), np.asarray(box.faces, np.int64)
+    a, b, c = f[10]
+    other = next(i for i, t in enumerate(f) if i != 10 and a in t and b in t)
+    x = next(q for q in f[other] if q not in (a, b))
+    k = len(v)                                # a vertex on edge (a, b), a millionth of it from a
+    v = np.vstack([v, v[a] + 1e-6 * (v[b] - v[a])])
+    f = f.copy()
+    f[10], f[other] = [k, b, c], [b, k, x]
+    f = np.vstack([f, [[a, k, c], [k, a, x]]])            # the two slivers; still closed
+    field = lambda p: np.c_[0.5 * p + 0.5, np.full(len(p), 0.6), np.zeros(len(p))]  # noqa: E731
+    baked = bake_new_region(v, f, field, 128, 4)
+    err = np.abs(sample_texture(baked.image, baked.uv.mean(axis=1))[:, :3] - field(v[f].mean(axis=1))[:, :3])
+    assert err.max() < 0.06                                   # measured 0.028 (the neighbour's centroid)
+    mr = np.concatenate([np.zeros_like(baked.image[..., :1]), baked.image[..., 3:5]], axis=2)
+    image, rough, metal = pbr_factors(mr, baked.uv, 1.0, 1.0)
+    assert image is None and (rough, metal) == pytest.approx((0.6, 0.0))
+
+
+def test_structural_check_finds_a_constant_channel_under_a_factor_of_one(cube_union, tmp_path, monkeypatch):
+    """A roughness of 0.6 everywhere, written as a texture under roughnessFactor 1.0, is what a
+    viewer that ignores the texture shows as fully rough: the GLB check names it, so an exporter
+    that wrote it fails instead of putting the file in place; the exporter's own file (the
+    constant as the factor) passes."""
+    from cm_mitsuba.errors import Failure
+    from cm_mitsuba.io.glb import glb_problems
+    from cm_mitsuba.texture import export
+
+    cube, r, reg = cube_union
+    field = lambda p: np.c_[0.5 * p + 0.5, np.full(len(p), 0.6), np.zeros(len(p))]  # noqa: E731
+    baked = bake_new_region(r.vertices, r.faces[reg.new_faces], field, 128)
+    flat = TexturedMesh(cube.vertices, cube.faces, uv=cube.uv, uv_faces=cube.uv_faces, texture=cube.texture)
+    good = export_glb(tmp_path / "good.glb", r.vertices, r.faces, reg, flat, baked.uv, baked.image)
+    assert glb_problems(good.path) == []
+    monkeypatch.setattr(export, "pbr_factors", lambda image, uv, rough, metal: (image, rough, metal))
+    with pytest.raises(Failure, match="roughness 0.6 everywhere .* write roughnessFactor 0.6"):
+        export_glb(tmp_path / "bad.glb", r.vertices, r.faces, reg, flat, baked.uv, baked.image)
+    assert not (tmp_path / "bad.glb").exists()
