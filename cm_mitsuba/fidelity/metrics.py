@@ -220,9 +220,9 @@ def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, refe
 
 def gltf_figures(path: Path) -> dict:
     """Structural problems of the GLB (Python check) and the Khronos validator's counts."""
-    from ..io.glb import glb_problems, khronos_report
+    from ..io.glb import constant_channel_problems, glb_problems, khronos_report
 
-    out = {"gltf_problems": len(glb_problems(path))}
+    out = {"gltf_problems": len(glb_problems(path) + constant_channel_problems(path, materials=("new",)))}
     khronos = khronos_report(path)
     if khronos is None or "failed" in khronos:
         out["gltf_validator_skipped"] = "Node.js/npm not available" if khronos is None else khronos["failed"]

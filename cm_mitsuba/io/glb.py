@@ -3,9 +3,10 @@
 :func:`glb_problems` reads a GLB the way a loader would and lists what is wrong: header and
 chunks, buffer views and accessors inside their buffers, POSITION bounds that match the data,
 indices inside the vertex range, unit normals, attribute counts that agree, materials,
-textures and images that exist and decode, factors in [0, 1], and constant roughness or
-metallic written as factors, not as a texture under a factor of 1 (viewers that ignore the
-texture show the factor). It needs nothing but numpy and Pillow.
+textures and images that exist and decode, factors in [0, 1]. It needs nothing but numpy
+and Pillow. :func:`constant_channel_problems` names a material whose roughness or metallic is
+one value, stored as a texture under a factor of 1 (viewers that ignore the texture show the
+factor); the package's own materials must not be one.
 
 :func:`khronos_report` runs the reference glTF-Validator (the ``gltf-validator`` npm package)
 with Node.js when ``node`` and ``npm`` are on the PATH, installing the package once into a
@@ -75,7 +76,23 @@ def glb_problems(path: str | os.PathLike) -> list[str]:
     for m, mesh in enumerate(doc.get("meshes", [])):
         for p, prim in enumerate(mesh.get("primitives", [])):
             problems += _primitive_problems(doc, binary, prim, f"mesh {m} primitive {p}", n_materials)
-    return problems + _material_problems(doc) + _image_problems(doc, binary) + _constant_channel_problems(doc, binary)
+    return problems + _material_problems(doc) + _image_problems(doc, binary)
+
+
+def constant_channel_problems(path: str | os.PathLike, materials: tuple[str, ...] | None = None) -> list[str]:
+    """Metallic-roughness textures of the named ``materials`` (all if None) that hold one value,
+    other than 1, wherever their faces sample them, under a factor that is not that value.
+
+    Not part of :func:`glb_problems`: such a file is valid glTF (a user's own mesh may be one).
+    The package writes a constant channel as its factor in every material it exports, and
+    checks its new material for it: viewers that ignore the texture show the factor alone (1.0
+    over a texture of 0.6 is fully rough there).
+    """
+    try:
+        doc, binary = _chunks(Path(path).read_bytes())
+    except (OSError, ValueError, struct.error, UnicodeDecodeError) as exc:
+        return [f"unreadable: {exc}"]
+    return _constant_channel_problems(doc, binary, materials)
 
 
 def _buffer_problems(doc: dict, binary: bytes) -> list[str]:
@@ -150,20 +167,17 @@ def _decoded_image(doc: dict, binary: bytes, texture: int) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(binary[start:start + view["byteLength"]])).convert("RGB"))
 
 
-def _constant_channel_problems(doc: dict, binary: bytes) -> list[str]:
-    """Metallic-roughness textures holding one value, other than 1, wherever their faces sample them.
-
-    glTF multiplies G (roughness) and B (metallic) by the factors; a viewer that ignores the
-    texture shows the factors alone (a factor 1.0 over a texture of 0.6 is rough metal there), so
-    a constant channel belongs in its factor. Sampled: the texel under each face's corners and
-    centroid (TEXCOORD_0, nearest texel).
-    """
+def _constant_channel_problems(doc: dict, binary: bytes, materials: tuple[str, ...] | None) -> list[str]:
+    """:func:`constant_channel_problems` on a parsed GLB. Sampled: the four texels a bilinear
+    lookup at each face's corners and centroid reads (TEXCOORD_0), of the faces with an area in UV."""
     problems = []
     for m, mesh in enumerate(doc.get("meshes", [])):
         for p, prim in enumerate(mesh.get("primitives", [])):
             try:
                 mat = doc["materials"][prim["material"]]
                 pbr = mat.get("pbrMetallicRoughness", {})
+                if materials is not None and mat.get("name") not in materials:
+                    continue
                 if "metallicRoughnessTexture" not in pbr or "TEXCOORD_0" not in prim.get("attributes", {}):
                     continue
                 uv = _accessor(doc, binary, prim["attributes"]["TEXCOORD_0"]).astype(np.float64)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Failure
-from ..io.glb import glb_problems
+from ..io.glb import constant_channel_problems, glb_problems
 from ..io.files import atomic_path, write_image
 from ..mesh.core import unique_rows, vertex_normals
 from ..mesh.objects import TexturedMesh
@@ -251,7 +251,8 @@ def export_glb(path, fused_vertices, fused_faces, regions: TextureRegions, origi
         scene.add_geometry(mesh, geom_name=part.name, node_name=part.name)
     with atomic_path(path) as tmp:
         tmp.write_bytes(scene.export(file_type="glb", include_normals=True))
-        problems = glb_problems(tmp)        # never put a broken GLB in place
+        # never put a broken GLB in place, nor one whose new material reads wrong in viewers
+        problems = glb_problems(tmp) + constant_channel_problems(tmp, materials=("new",))
         if problems:
             raise Failure(f"the GLB written for {path.name} is malformed: {'; '.join(problems[:3])}")
     result = GLBExport(path, {p.name: len(p.faces) for p in parts})

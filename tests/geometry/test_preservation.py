@@ -420,11 +420,11 @@ def test_the_demo_glb_writes_its_constant_roughness_as_the_factor(demo_run):
     (slivers and needles the band's remesher leaves) used to read empty texels of the atlas (0:
     black, roughness 0), so the channel was not constant and the GLB carried a texture under a
     roughnessFactor of 1.0, which viewers that ignore the texture show as fully rough."""
-    from cm_mitsuba.io.glb import _chunks, glb_problems
+    from cm_mitsuba.io.glb import _chunks, constant_channel_problems, glb_problems
 
     out, _ = demo_run
     doc, _ = _chunks((out / "fused.glb").read_bytes())
     new = next(m for m in doc["materials"] if m["name"] == "new")["pbrMetallicRoughness"]
     assert "metallicRoughnessTexture" not in new
     assert (new["roughnessFactor"], new["metallicFactor"]) == pytest.approx((0.6, 0.0))
-    assert glb_problems(out / "fused.glb") == []
+    assert glb_problems(out / "fused.glb") == [] and constant_channel_problems(out / "fused.glb") == []

@@ -363,7 +363,7 @@ def test_structural_check_finds_a_constant_channel_under_a_factor_of_one(cube_un
     that wrote it fails instead of putting the file in place; the exporter's own file (the
     constant as the factor) passes."""
     from cm_mitsuba.errors import Failure
-    from cm_mitsuba.io.glb import glb_problems
+    from cm_mitsuba.io.glb import constant_channel_problems, glb_problems
     from cm_mitsuba.texture import export
 
     cube, r, reg = cube_union
@@ -371,7 +371,14 @@ def test_structural_check_finds_a_constant_channel_under_a_factor_of_one(cube_un
     baked = bake_new_region(r.vertices, r.faces[reg.new_faces], field, 128)
     flat = TexturedMesh(cube.vertices, cube.faces, uv=cube.uv, uv_faces=cube.uv_faces, texture=cube.texture)
     good = export_glb(tmp_path / "good.glb", r.vertices, r.faces, reg, flat, baked.uv, baked.image)
-    assert glb_problems(good.path) == []
+    assert glb_problems(good.path) == [] and constant_channel_problems(good.path) == []
+    # An original whose own texture is constant under factors of 1 is written with the factors too.
+    constant = TexturedMesh(cube.vertices, cube.faces, uv=cube.uv, uv_faces=cube.uv_faces, texture=cube.texture,
+                            metallic_roughness=np.full_like(cube.texture, 0.6), roughness=1.0, metallic=1.0)
+    theirs = export_glb(tmp_path / "theirs.glb", r.vertices, r.faces, reg, constant, baked.uv, baked.image)
+    preserved = load_glb_parts(theirs.path)["preserved"]
+    assert (preserved.roughness, preserved.metallic) == pytest.approx((0.6, 0.6), abs=1e-6)
+    assert constant_channel_problems(theirs.path) == []
     monkeypatch.setattr(export, "pbr_factors", lambda image, uv, rough, metal: (image, rough, metal))
     with pytest.raises(Failure, match="roughness 0.6 everywhere .* write roughnessFactor 0.6"):
         export_glb(tmp_path / "bad.glb", r.vertices, r.faces, reg, flat, baked.uv, baked.image)
