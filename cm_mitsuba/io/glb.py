@@ -159,17 +159,17 @@ def _material_problems(doc: dict) -> list[str]:
     return problems
 
 
-def _decoded_image(doc: dict, binary: bytes, texture: int) -> np.ndarray:
-    from PIL import Image
-
-    view = doc["bufferViews"][doc["images"][doc["textures"][texture]["source"]]["bufferView"]]
+def _image_bytes(doc: dict, binary: bytes, image: int) -> io.BytesIO:
+    view = doc["bufferViews"][doc["images"][image]["bufferView"]]
     start = view.get("byteOffset", 0)
-    return np.asarray(Image.open(io.BytesIO(binary[start:start + view["byteLength"]])).convert("RGB"))
+    return io.BytesIO(binary[start:start + view["byteLength"]])
 
 
 def _constant_channel_problems(doc: dict, binary: bytes, materials: tuple[str, ...] | None) -> list[str]:
     """:func:`constant_channel_problems` on a parsed GLB. Sampled: the four texels a bilinear
     lookup at each face's corners and centroid reads (TEXCOORD_0), of the faces with an area in UV."""
+    from PIL import Image
+
     problems = []
     for m, mesh in enumerate(doc.get("meshes", [])):
         for p, prim in enumerate(mesh.get("primitives", [])):
@@ -183,7 +183,8 @@ def _constant_channel_problems(doc: dict, binary: bytes, materials: tuple[str, .
                 uv = _accessor(doc, binary, prim["attributes"]["TEXCOORD_0"]).astype(np.float64)
                 idx = (_accessor(doc, binary, prim["indices"]).ravel() if "indices" in prim
                        else np.arange(len(uv))).reshape(-1, 3)
-                image = _decoded_image(doc, binary, pbr["metallicRoughnessTexture"]["index"])
+                source = doc["textures"][pbr["metallicRoughnessTexture"]["index"]]["source"]
+                image = np.asarray(Image.open(_image_bytes(doc, binary, source)).convert("RGB"))
             except (KeyError, IndexError, ValueError, OSError):
                 continue        # reported by the structural checks
             corners = uv[idx]
@@ -193,7 +194,7 @@ def _constant_channel_problems(doc: dict, binary: bytes, materials: tuple[str, .
             corners = corners[np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) > 1e-12]
             points = np.concatenate([corners.reshape(-1, 2), corners.mean(axis=1)])
             h, w = image.shape[:2]
-            x0, y0 = np.floor(points[:, 0] * w - 0.5).astype(np.int64), np.floor(points[:, 1] * h - 0.5).astype(np.int64)
+            x0, y0 = (np.floor(points[:, k] * n - 0.5).astype(np.int64) for k, n in ((0, w), (1, h)))
             texel = np.concatenate([image[np.clip(y0 + dy, 0, h - 1), np.clip(x0 + dx, 0, w - 1)]
                                     for dy in (0, 1) for dx in (0, 1)])
             for channel, name, key in ((1, "roughness", "roughnessFactor"), (2, "metallic", "metallicFactor")):
@@ -212,11 +213,9 @@ def _image_problems(doc: dict, binary: bytes) -> list[str]:
     from PIL import Image
 
     problems = []
-    for k, image in enumerate(doc.get("images", [])):
+    for k in range(len(doc.get("images", []))):
         try:
-            view = doc["bufferViews"][image["bufferView"]]
-            start = view.get("byteOffset", 0)
-            Image.open(io.BytesIO(binary[start:start + view["byteLength"]])).load()
+            Image.open(_image_bytes(doc, binary, k)).load()
         except Exception as exc:  # any decoding failure is the finding
             problems.append(f"image {k}: cannot be decoded ({type(exc).__name__})")
     return problems

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .regions import TextureDataError, _mesh_arrays
+from .regions import TextureDataError, _mesh_arrays, bilinear_texels
 
 __all__ = ["AtlasTooSmallError", "BakedAtlas", "bake_new_region"]
 
@@ -178,9 +178,8 @@ def _fill_footprints(image: np.ndarray, filled: np.ndarray, tri: np.ndarray, cor
     size = filled.shape[0]
     points = np.concatenate([tri.reshape(-1, 2), tri.mean(axis=1)])
     where = np.concatenate([corners.reshape(-1, 3), corners.mean(axis=1)])
-    x0, y0 = (np.floor(points[:, k] - 0.5).astype(np.int64) for k in (0, 1))
-    texel = np.concatenate([np.clip(y0 + dy, 0, size - 1) * size + np.clip(x0 + dx, 0, size - 1)
-                            for dy in (0, 1) for dx in (0, 1)])
+    xs, ys, _, _ = bilinear_texels(points[:, 0], points[:, 1], size, size)
+    texel = np.concatenate([row * size + col for row in ys for col in xs])
     source = np.tile(np.arange(len(points)), 4)
     empty = ~filled.reshape(-1)[texel]
     if not empty.any():

@@ -22,7 +22,7 @@ from ..errors import BadInput
 from ..mesh.core import closest_points, verbatim_faces
 from ..mesh.objects import GREY, TexturedMesh
 
-__all__ = ["TextureDataError", "TextureRegions", "texture_regions", "corner_uv", "sample_texture",
+__all__ = ["TextureDataError", "TextureRegions", "texture_regions", "corner_uv", "sample_texture", "bilinear_texels",
            "closest_surface_points", "transfer_colors", "project_reference_image", "GREY"]
 
 #: Colour given to meshes without texture or vertex colours (render.py's default grey).
@@ -128,6 +128,19 @@ def corner_uv(mesh: TexturedMesh, faces: np.ndarray | None = None) -> np.ndarray
 #  Texture lookups and colour transfer
 # ----------------------------------------------------------------------------
 
+def bilinear_texels(x: np.ndarray, y: np.ndarray, w: int, h: int, wrap: str = "clamp"):
+    """The texels a bilinear lookup at image coordinates ``x`` (right) and ``y`` (row), in texels,
+    reads: ``((x0, x1), (y0, y1), fx, fy)``, column and row indices and the weights of the second
+    ones. ``wrap`` is ``'repeat'`` or ``'clamp'``."""
+    x, y = np.asarray(x, np.float64) - 0.5, np.asarray(y, np.float64) - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = x - x0, y - y0
+    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    if wrap == "repeat":
+        return (x0 % w, (x0 + 1) % w), (y0 % h, (y0 + 1) % h), fx, fy
+    return (np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)), (np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1)), fx, fy
+
+
 def sample_texture(image: np.ndarray, uv: np.ndarray, wrap: str = "repeat") -> np.ndarray:
     """Bilinear lookup of ``image`` (H,W[,C]) at ``uv`` (N,2) (v up; texel centres at half
     integers): (N,C) float32. ``wrap`` is ``'repeat'`` (glTF's and OBJ's default) or ``'clamp'``."""
@@ -139,15 +152,8 @@ def sample_texture(image: np.ndarray, uv: np.ndarray, wrap: str = "repeat") -> n
     if wrap not in ("repeat", "clamp"):
         raise TextureDataError(f"wrap must be 'repeat' or 'clamp', got {wrap!r}")
     h, w = img.shape[:2]
-    x = uv[:, 0] * w - 0.5
-    y = (1.0 - uv[:, 1]) * h - 0.5
-    x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
-    if wrap == "repeat":
-        xs, ys = (x0 % w, (x0 + 1) % w), (y0 % h, (y0 + 1) % h)
-    else:
-        xs, ys = (np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)), (np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1))
+    xs, ys, fx, fy = bilinear_texels(uv[:, 0] * w, (1.0 - uv[:, 1]) * h, w, h, wrap)
+    fx, fy = fx[:, None], fy[:, None]
     top = img[ys[0], xs[0]] * (1 - fx) + img[ys[0], xs[1]] * fx
     bottom = img[ys[1], xs[0]] * (1 - fx) + img[ys[1], xs[1]] * fx
     return (top * (1 - fy) + bottom * fy).astype(np.float32)
