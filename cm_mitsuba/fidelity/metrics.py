@@ -56,7 +56,9 @@ around the seam, and texture look-ups):
   colour in the albedo pass (:func:`~cm_mitsuba.texture.seam.speckle_share`).
 * ``on_original_de_median`` / ``_p95``: where new surface still lies on M_o, CIEDE2000
   between the new material's base colour and M_o's texture at the same points.
-* ``detail_kept``: share of M_e's lightness detail the inserted part's colours keep.
+* ``detail_kept``: share of M_e's lightness detail the inserted part's colours keep; NaN where
+  M_e's part has none to see (``part_lightness_std``, its L* spread, below
+  :data:`~cm_mitsuba.texture.metrics.VISIBLE_DETAIL_LIGHTNESS`).
 * ``part_de_median`` / ``_p95``: on the same part (farther than 2% of the diagonal from M_o),
   CIEDE2000 between the new material's base colour and M_e's colours at the same points: what
   harmonisation changed of the generated part (a tint, blotches; lightness detail alone does
@@ -193,7 +195,7 @@ def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, refe
 
     nan = float("nan")
     out = {"on_original_de_median": nan, "on_original_de_p95": nan, "on_original_points": 0, "detail_kept": nan,
-           "part_de_median": nan, "part_de_p95": nan}
+           "part_lightness_std": nan, "part_de_median": nan, "part_de_p95": nan}
     if "new" not in parts:
         return out
     new = parts["new"]
@@ -211,9 +213,10 @@ def texture_figures(parts: dict[str, TexturedMesh], original: TexturedMesh, refe
         generated = _base_color_at(reference, s.points[part])
         de = delta_e2000(lab_from_srgb(colors[part]), lab_from_srgb(generated))
         out.update(part_de_median=float(np.median(de)), part_de_p95=float(np.percentile(de, 95)))
+        out["part_lightness_std"] = float(np.std(lab_from_srgb(generated)[:, 0]))
         try:
             out["detail_kept"] = detail_kept(s.points[part], generated, colors[part])
-        except ValueError:     # the generated part has no lightness detail to keep
+        except ValueError:     # M_e's part has no visible lightness detail to keep
             pass
     return out
 

@@ -38,6 +38,8 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from ..mesh.core import Surface
+
 #: Header of Mitsuba's ``.vol`` grid files: magic, version, encoding (1: float32), size, channels, bbox.
 _VOL_HEADER = np.dtype([("magic", "S3"), ("version", "u1"), ("encoding", "<i4"), ("size", "<i4", 3),
                         ("channels", "<i4"), ("bbox", "<f4", 6)])
@@ -326,46 +328,77 @@ def narrow_band_distance(v: np.ndarray, f: np.ndarray, axes: Sequence[np.ndarray
     return values.reshape(res)
 
 
-class MeshDistance:
+class MeshDistance(Surface):
     """Signed distance (negative inside) from points to one triangle mesh, for many queries.
 
-    ``sign="winding"``: the exact distance from libigl's AABB tree and the sign from its fast
-    winding number (robust to small defects), both trees built once here. libigl's own
-    ``signed_distance`` with that sign rebuilds both per call (0.3 s at 100k faces) and its
-    distances are not the point-mesh distance (~0.1 % off on a closed 100k-face mesh, the signs
-    the same; ~0 instead of 1 at the centre of an open hemisphere, libigl 2.6.3).
-    ``sign="pseudonormal"``: libigl's ``signed_distance`` with the pseudonormal sign (exact for a
-    closed, clean mesh), one call per query.
+    libigl's AABB tree is built once (a :class:`~cm_mitsuba.mesh.core.Surface`), and so is what
+    the sign needs: for ``sign="winding"`` the fast winding number's BVH (robust to small
+    defects), for ``sign="pseudonormal"`` the angle-weighted pseudonormals of faces, edges and
+    vertices (exact for a closed, clean mesh). libigl's own ``signed_distance`` rebuilds both per call: 0.3 s at
+    100k faces, and ~30 ms on the few thousand faces round a band, where the binding asks for
+    eight points at a time, hundreds of times. With the winding sign its distances are not the
+    point-mesh distance either (~0.1 % off on a closed 100k-face mesh, the signs the same; ~0
+    instead of 1 at the centre of an open hemisphere, libigl 2.6.3); with the pseudonormal
+    sign it returns what :meth:`signed` does, to the last bit (a test).
     """
+
+    #: a barycentric coordinate at most this is on the face's edge (libigl's pseudonormal_test)
+    ON_EDGE = 1e-12
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, sign: str = "winding"):
         import igl
 
         if sign not in ("winding", "pseudonormal"):
             raise ValueError(f"sign must be 'winding' or 'pseudonormal', got {sign!r}")
-        self.vertices = np.ascontiguousarray(vertices, np.float64)
-        self.faces = np.ascontiguousarray(faces, np.int64)
+        super().__init__(vertices, faces)
         self.sign = sign
         if sign == "winding":
-            self._tree, self._winding = igl.AABB(), igl.FastWindingNumberBVH()
-            self._tree.init(self.vertices, self.faces)
+            self._winding = igl.FastWindingNumberBVH()
             self._winding.init(self.vertices, self.faces)
+        else:
+            v, f = self.vertices, self.faces
+            self._face_normals = igl.per_face_normals(v, f, np.zeros(3))
+            self._vertex_normals = igl.per_vertex_normals(v, f, igl.PER_VERTEX_NORMALS_WEIGHTING_TYPE_ANGLE)
+            self._edge_normals, _, self._edge_of_corner = igl.per_edge_normals(
+                v, f, igl.PER_EDGE_NORMALS_WEIGHTING_TYPE_UNIFORM)
 
     def __repr__(self) -> str:
         return f"MeshDistance(faces={len(self.faces)}, sign={self.sign!r})"
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
-        import igl
+        return self.signed(points)[0]
 
+    def signed(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(N,) signed distances, (N, 3) closest points and, with the pseudonormal sign, the (N, 3)
+        pseudonormal at each closest point (the face's, an edge's or a vertex's, as the closest
+        point lies inside a face, on an edge or at a corner); None with the winding sign."""
         p = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
         if len(p) == 0:
-            return np.zeros(0)
-        if self.sign == "pseudonormal":
-            return igl.signed_distance(p, self.vertices, self.faces,
-                                       sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)[0]
-        distance = np.sqrt(np.maximum(self._tree.squared_distance(self.vertices, self.faces, p)[0], 0.0))
-        # |w|, as libigl's own: inside an inside-out mesh is negative too
-        return np.where(np.abs(self._winding.winding_number(p)) < 0.5, distance, -distance)
+            return np.zeros(0), np.zeros((0, 3)), None if self.sign == "winding" else np.zeros((0, 3))
+        squared, face, closest = self.closest(p)
+        distance = np.sqrt(np.maximum(squared, 0.0))
+        if self.sign == "winding":
+            # |w|, as libigl's own: inside an inside-out mesh is negative too
+            return np.where(np.abs(self._winding.winding_number(p)) < 0.5, distance, -distance), closest, None
+        normal = self._pseudonormals(face, closest)
+        outside = np.einsum("ij,ij->i", p - closest, normal) >= 0
+        return np.where(outside, distance, -distance), closest, normal
+
+    def _pseudonormals(self, face: np.ndarray, closest: np.ndarray) -> np.ndarray:
+        import igl
+
+        corners = self.faces[face]
+        v = self.vertices
+        bary = igl.barycentric_coordinates(closest, v[corners[:, 0]], v[corners[:, 1]], v[corners[:, 2]])
+        zero = bary <= self.ON_EDGE
+        count = zero.sum(axis=1)
+        normal = self._face_normals[face]
+        on_edge = count == 1    # the edge opposite the zero coordinate's corner
+        edge = self._edge_of_corner[len(self.faces) * np.argmax(zero[on_edge], axis=1) + face[on_edge]]
+        normal[on_edge] = self._edge_normals[edge]
+        at_corner = count >= 2  # the corner whose coordinate is not zero
+        normal[at_corner] = self._vertex_normals[corners[at_corner, np.argmax(~zero[at_corner], axis=1)]]
+        return normal
 
 
 def signed_distance(v: np.ndarray, f: np.ndarray, points: np.ndarray, sign: str = "winding") -> np.ndarray:

@@ -37,7 +37,7 @@ from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersect
 from .metrics import COINCIDENT
 from ..render.passes import render_mesh_passes
 from ..mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
-from ..fields.sdfgrid import SDFGrid
+from ..fields.sdfgrid import MeshDistance, SDFGrid
 from ..plugins.sdf_normal import integrator_dict, outputs as sdf_outputs
 
 
@@ -169,7 +169,8 @@ class MeshBlendField:
                  free: np.ndarray, ramp: float, box: tuple[np.ndarray, np.ndarray]):
         lo, hi = box
         pad = 0.5 * (hi - lo)
-        self._meshes = [_cropped(*mesh, lo - pad, hi + pad) for mesh in (boolean, reference)]
+        self._meshes = [MeshDistance(*_cropped(*mesh, lo - pad, hi + pad), sign="pseudonormal")
+                        for mesh in (boolean, reference)]
         vt = boolean[0]
         inside = np.all((vt > lo - pad) & (vt < hi + pad), axis=1)
         frozen = vt[~free & inside] if (~free & inside).any() else np.full((1, 3), 1e30)
@@ -178,14 +179,14 @@ class MeshBlendField:
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __repr__(self) -> str:
-        return (f"MeshBlendField(faces={len(self._meshes[0][1])}+{len(self._meshes[1][1])}, "
+        return (f"MeshBlendField(faces={len(self._meshes[0].faces)}+{len(self._meshes[1].faces)}, "
                 f"ramp={self.ramp:.3g})")
 
     def _evaluate(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # project_to_sdf asks for the value and then the gradient at the same points: one query for both
         if self._last is not None and self._last[0].shape == p.shape and np.array_equal(self._last[0], p):
             return self._last[1], self._last[2]
-        (d_t, g_t), (d_e, g_e) = (_signed_distance_gradient(*mesh, p) for mesh in self._meshes)
+        (d_t, g_t), (d_e, g_e) = (_signed_distance_gradient(mesh, p) for mesh in self._meshes)
         free, frozen = self._trees
         w = freedom(free.query(p)[0], frozen.query(p)[0], self.ramp)
         value = (1.0 - w) * d_t + w * d_e
@@ -213,14 +214,10 @@ def _cropped(vertices: np.ndarray, faces: np.ndarray, lo: np.ndarray, hi: np.nda
     return np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(f[inside[f].any(axis=1)])
 
 
-def _signed_distance_gradient(vertices: np.ndarray, faces: np.ndarray, p: np.ndarray
-                              ) -> tuple[np.ndarray, np.ndarray]:
+def _signed_distance_gradient(distance: MeshDistance, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N,) signed distance to the mesh (pseudonormal sign) and its (N,3) gradient: the unit
     direction from the closest point, or the pseudonormal there for points on the surface."""
-    if len(p) == 0:
-        return np.zeros(0), np.zeros((0, 3))
-    s, _, c, n = igl.signed_distance(np.ascontiguousarray(p), vertices, faces,
-                                     sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    s, c, n = distance.signed(p)
     away = p - c
     length = np.linalg.norm(away, axis=1)
     on = length < 1e-12

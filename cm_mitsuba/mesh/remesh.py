@@ -66,11 +66,23 @@ class _Edges:
     he_edge: np.ndarray   # (3F,) edge of every half-edge
 
 
+def _stable_order(keys: np.ndarray, span: int) -> np.ndarray:
+    """``np.argsort(keys, kind="stable")`` for integer keys in [0, span): the same permutation, from
+    an unstable sort of keys made distinct by their index (numpy's vectorised sort, ~3x faster
+    than its stable one at a band's sizes). The remesher sorts every round."""
+    n = len(keys)
+    if n < 2 or span * n >= 2 ** 62:
+        return np.argsort(keys, kind="stable")
+    return np.argsort(keys.astype(np.int64) * n + np.arange(n), kind="quicksort")
+
+
 def _edges(faces: np.ndarray) -> _Edges:
     src = faces.ravel()
     dst = faces[:, [1, 2, 0]].ravel()
-    key = _edge_keys(np.minimum(src, dst), np.maximum(src, dst))
-    order = np.argsort(key, kind="stable")
+    lo, hi = np.minimum(src, dst), np.maximum(src, dst)
+    key = _edge_keys(lo, hi)
+    n = int(hi.max()) + 1 if len(hi) else 1
+    order = _stable_order(lo.astype(np.int64) * n + hi, n * n)   # the order of (lo, hi), as of key
     sk = key[order]
     first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]]) if len(sk) else np.zeros(0, np.int64)
     count = np.diff(np.r_[first, len(sk)])
@@ -421,7 +433,7 @@ def _opposite(faces: np.ndarray, he: np.ndarray) -> np.ndarray:
 
 def _csr(keys: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """``values`` grouped by ``keys`` in [0, n): (row pointers (n+1,), grouped values)."""
-    order = np.argsort(keys, kind="stable")
+    order = _stable_order(keys, n)
     return np.r_[0, np.cumsum(np.bincount(keys, minlength=n))], values[order]
 
 

@@ -83,6 +83,12 @@ def load_scene(path: str | Path, params: dict | None = None) -> mi.Scene:
     path = Path(path)
     if not path.is_file():
         raise SpecError(f"scene file not found: {path}")
+    exr = [p.name for p in scene_files(path)[1:] if p.suffix.lower() == ".exr"]
+    if exr and dr.thread_count() < 2:
+        # Mitsuba 3.9's OpenEXR reader and writer wait forever on a one-thread pool (measured)
+        raise SpecError(f"scene {path.name} has OpenEXR textures ({', '.join(exr[:3])}), which Mitsuba cannot read "
+                        f"with one thread (CM_MITSUBA_THREADS={dr.thread_count()}): set CM_MITSUBA_THREADS to 2 "
+                        "or more, or convert them to PNG")
     try:
         return mi.load_file(str(path), **{k: str(v).lower() if isinstance(v, bool) else str(v)
                                           for k, v in (params or {}).items()})

@@ -35,10 +35,14 @@ from ..io.files import atomic_path, write_image
 from ..mesh.core import unique_rows, vertex_normals
 from ..mesh.objects import TexturedMesh
 from .bake import bake_new_region
-from .regions import (GREY, TextureDataError, TextureRegions, _checked_mesh, _mesh_arrays, corner_uv,
-                      transfer_colors)
+from .regions import (GREY, TextureDataError, TextureRegions, _checked_mesh, _mesh_arrays, closest_surface_points,
+                      corner_uv, transfer_colors)
 
-__all__ = ["GLBExport", "TEXTURE_FORMATS", "export_glb", "pbr_factors"]
+__all__ = ["GLBExport", "TEXTURE_FORMATS", "export_glb", "pbr_factors", "shading_normals"]
+
+#: new surface lying on M_o takes M_o's shading normal where its own is turned by less than the
+#: first angle (degrees) from it, its own beyond the second, a linear fade between
+KEPT_NORMAL_DEGREES = (5.0, 15.0)
 
 #: Side-file formats for the texture images: 8-bit PNG, 16-bit PNG, float EXR.
 TEXTURE_FORMATS = {"png8": (".png", 8), "png16": (".png", 16), "exr": (".exr", 32)}
@@ -180,6 +184,45 @@ def _pil8(image: np.ndarray):
     return Image.fromarray(np.round(np.clip(np.asarray(image, np.float64), 0.0, 1.0) * 255).astype(np.uint8))
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+
+
+def shading_normals(vertices: np.ndarray, faces: np.ndarray, regions: TextureRegions, original: TexturedMesh,
+                    within: float) -> np.ndarray:
+    """(V,3) unit normals the GLB stores for the fused mesh: M_o's where the surface is M_o's.
+
+    The preserved faces' corners take M_o's normals at the same vertices (the file's own where M_o
+    has them, else :func:`~cm_mitsuba.mesh.core.vertex_normals` of M_o, as M_o is rendered), so
+    what was not edited also shades as before. New surface within ``within`` of M_o (the band
+    re-made where the reference keeps M_o's shape) takes M_o's normal at its closest point,
+    fading to its own from ``within`` to twice that and as its own turns away from M_o's
+    (:data:`KEPT_NORMAL_DEGREES`: a fillet leaving M_o keeps its own shading). Its own
+    normals, averaged over re-made faces a few degrees off M_o's, shaded a ring darker than M_o
+    beside the material boundary (spot-2's ring L* gap, with the same albedo on both sides).
+    The rest: the fused mesh's own area-weighted normals."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    ov, of = original.vertices, original.faces
+    shape = vertex_normals(ov, of)
+    theirs = original.normals if original.normals is not None else shape
+    out = vertex_normals(v, f)
+    if len(regions.new_faces):
+        ids = np.unique(f[regions.new_faces])
+        face, bary, squared = closest_surface_points(v[ids], ov, of)
+        at = lambda normals: _unit(np.einsum("nk,nkc->nc", bary, normals[of[face]]))  # noqa: E731
+        own, full, none = out[ids], *KEPT_NORMAL_DEGREES
+        # whether the surface follows M_o's shape there: against M_o's geometric normal, not its
+        # shading one (authored normals may be turned from the faces by design)
+        turned = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", own, at(shape)), -1.0, 1.0)))
+        near = np.clip(2.0 - np.sqrt(squared) / max(within, 1e-300), 0.0, 1.0)
+        w = (near * np.clip((none - turned) / (none - full), 0.0, 1.0))[:, None]
+        out[ids] = _unit((1.0 - w) * own + w * at(theirs))
+    if len(regions.preserved_faces):
+        source = of[regions.original_faces[:, None], regions.corner_map]
+        out[f[regions.preserved_faces].ravel()] = theirs[source.ravel()]
+    return out
+
+
 def _vertices_of_corners(v, normals, faces, uv):
     """Split vertices where a position carries several UVs: (positions, normals, faces, uv)."""
     corner_uv_ = np.ascontiguousarray(uv.reshape(-1, 2), np.float64)
@@ -195,7 +238,8 @@ def _write_side(name: str, image: np.ndarray, stem: Path, fmt: str) -> Path:
 
 def export_glb(path, fused_vertices, fused_faces, regions: TextureRegions, original: TexturedMesh,
                new_uv=None, new_base_color=None, new_metallic_roughness=None, *,
-               texture_format: str | None = None, texture_dir=None, bake_size: int = 1024) -> GLBExport:
+               texture_format: str | None = None, texture_dir=None, bake_size: int = 1024,
+               on_original: float = 0.002) -> GLBExport:
     """Write the fused mesh as a GLB: the preserved part with the original textures, the new part baked.
 
     ======================  ==========================================================
@@ -209,6 +253,8 @@ def export_glb(path, fused_vertices, fused_faces, regions: TextureRegions, origi
     texture_format          also write every texture as ``'png8'``, ``'png16'`` or ``'exr'``
     texture_dir             folder of those side files (default: next to ``path``)
     bake_size               atlas size when the preserved part must be baked (vertex colours)
+    on_original             new surface this close to M_o (x the fused mesh's diagonal)
+                            shades with M_o's normals (:func:`shading_normals`)
     ======================  ==========================================================
 
     Primitives without faces are left out. Source textures that are not 8-bit are quantised
@@ -237,7 +283,9 @@ def export_glb(path, fused_vertices, fused_faces, regions: TextureRegions, origi
         parts.append(_new_part(f, regions, original, new_uv, new_base_color, new_metallic_roughness))
 
     # ---------------- scene: one mesh + material per part ----------------
-    normals = vertex_normals(v, f)  # from the whole mesh, so shading is continuous across the parts
+    # one set for the whole mesh, so shading is continuous across the parts
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    normals = shading_normals(v, f, regions, original, on_original * diag)
     scene = trimesh.Scene()
     for part in parts:
         pv, pn, pf, puv = _vertices_of_corners(v, normals, part.faces, part.uv)

@@ -194,7 +194,8 @@ def fuse_texture(fused_vertices: np.ndarray, fused_faces: np.ndarray, original: 
     atlas = bake_new_region(fused_vertices, sampled.new_faces, colours.harmonised(result),
                             texture_size=texture_size, max_size=4 * texture_size)
     seconds["bake"] = lap()
-    export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image)
+    export_glb(out / "fused.glb", fused_vertices, fused_faces, regions, original, atlas.uv, atlas.image,
+               on_original=on_original)
     seconds["export"] = lap()
     write_image(out / "texture" / "new_base_color.png", atlas.image[..., :3])
     report = _report(sampled, new_colors, pr_colors, result, regions, seconds)

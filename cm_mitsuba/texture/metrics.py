@@ -78,15 +78,25 @@ def detail_retention(points, colors_before, colors_after, k: int = 6) -> float:
     return lightness_gradient_energy(points, colors_after, k) / before
 
 
+#: below this spread of L* (standard deviation) the colours have no detail one could see
+#: (about one just-noticeable difference): there is none to keep
+VISIBLE_DETAIL_LIGHTNESS = 1.0
+
+
 def detail_kept(points, colors_before, colors_after, k: int = 6) -> float:
     """Share of the original L* gradients still present: sum(g_after . g_before) / sum(g_before^2).
 
     Unlike :func:`detail_retention` it ignores gradients the harmonisation added
-    (noise, ramps) and only measures what is left of the original detail.
+    (noise, ramps) and only measures what is left of the original detail. Undefined (ValueError)
+    where ``colors_before`` vary by less than :data:`VISIBLE_DETAIL_LIGHTNESS`: the ratio then
+    divides by gradients nobody sees (bob-2's box: L* spread 0.46, "kept" 0.55 of it while the
+    part changed by a median dE00 of 0.5).
     """
+    spread = float(np.std(lab_from_srgb(colors_before)[:, 0])) if len(colors_before) else 0.0
+    if spread < VISIBLE_DETAIL_LIGHTNESS:
+        raise ValueError(f"colors_before vary by {spread:.2g} L* (< {VISIBLE_DETAIL_LIGHTNESS}): "
+                         "no visible detail to keep")
     gb = lightness_differences(points, colors_before, k)
-    if not np.any(gb):
-        raise ValueError("colors_before have no lightness variation; detail is undefined")
     return float(np.dot(lightness_differences(points, colors_after, k), gb) / np.dot(gb, gb))
 
 
@@ -116,7 +126,10 @@ def texture_report(new_points, colors_before, colors_after, pr_points, pr_colors
     out["seam_pairs"] = seam["pairs"]
     out["distribution_reduction"] = 1.0 - out["distribution_distance_after"] / max(out["distribution_distance_before"], 1e-12)
     out["detail_retention"] = detail_retention(new_points, colors_before, colors_after)
-    out["detail_kept"] = detail_kept(new_points, colors_before, colors_after)
+    try:
+        out["detail_kept"] = detail_kept(new_points, colors_before, colors_after)
+    except ValueError:      # no visible detail to keep: None in the JSON report
+        out["detail_kept"] = None
     return out
 
 

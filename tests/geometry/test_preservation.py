@@ -191,9 +191,9 @@ def test_core_geometry_tests_pass_with_the_other_manifold3d(tmp_path):
     into a scratch folder that shadows the locked one). Skipped when the registry is unreachable.
     The guard's tests (a monkeypatched blend, whatever the Boolean) are left out: a minute of the
     suite's budget that tests nothing about the library; so are the tests of the whole
-    pipeline's run, whose only library-dependent part is the Boolean that the tests here check
-    face by face (the blend freezes, and the GLB writes, what the Boolean kept verbatim, with any
-    library)."""
+    pipeline's run (marked ``pipeline``), whose only library-dependent part is the Boolean that
+    the tests here check face by face (the blend freezes, and the GLB writes, what the Boolean
+    kept verbatim, with any library)."""
     target = tmp_path / "site"
     pip = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check",
                           "--no-deps", "--target", str(target), OTHER_MANIFOLD],
@@ -207,7 +207,7 @@ def test_core_geometry_tests_pass_with_the_other_manifold3d(tmp_path):
     assert str(target) in probe.stdout, probe.stdout + probe.stderr     # the scratch copy shadows the lock's
     assert probe.stdout.split()[-1] == OTHER_MANIFOLD.split("==")[-1]
     run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                          "-m", "not slow and not guard", "-k", "not (test_pipeline_preserves or test_the_demo_bake)",
+                          "-m", "not slow and not guard and not pipeline",
                           str(ROOT / "tests" / "geometry" / "test_preservation.py"), str(ROOT / "tests" / "geometry" / "test_boolean.py")],
                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
@@ -250,6 +250,7 @@ def demo_run(tmp_path_factory):
     return out, result
 
 
+@pytest.mark.pipeline
 def test_pipeline_preserves_every_far_face_in_ply_and_glb(demo_run):
     from cm_mitsuba.io.files import load_glb_parts, load_mesh
     from cm_mitsuba.texture.regions import corner_uv
@@ -405,6 +406,7 @@ def test_an_optimisation_that_made_the_band_worse_keeps_the_warm_start(monkeypat
     assert not blend.rejected and np.allclose(blend.frame.to_unit(blend.vertices), warm[0], atol=1e-9)
 
 
+@pytest.mark.pipeline
 def test_the_demo_bake_is_not_speckled_at_the_foot(demo_run):
     """The texture report measures isolated dots of another colour in the albedo renders of the
     GLB (the bake's residual field left free between its samples at the inserted part's foot
@@ -415,6 +417,7 @@ def test_the_demo_bake_is_not_speckled_at_the_foot(demo_run):
     assert 0.0 <= texture["rendered_albedo_speckle"] < 0.015
 
 
+@pytest.mark.pipeline
 def test_the_demo_glb_writes_its_constant_roughness_as_the_factor(demo_run):
     """The demo's new material has roughness 0.6 and metallic 0 everywhere. A dozen of its faces
     (slivers and needles the band's remesher leaves) used to read empty texels of the atlas (0:

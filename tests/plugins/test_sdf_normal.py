@@ -134,6 +134,31 @@ def test_mesh_distance_is_the_point_mesh_distance_with_the_winding_sign():
         MeshDistance(v, f, "nearest")
 
 
+def test_pseudonormal_distance_is_libigls_own_with_its_trees_built_once():
+    """The pseudonormal sign from normals built once: libigl's ``signed_distance`` (which rebuilds
+    its tree and normals per call) to the last bit, on points off the surface and on its faces,
+    edges and corners, where the normal is the face's, the edge's or the vertex's pseudonormal."""
+    import igl
+    import trimesh
+
+    from cm_mitsuba.fields.sdfgrid import MeshDistance
+
+    rng = np.random.default_rng(3)
+    for mesh in (trimesh.creation.icosphere(subdivisions=2), trimesh.creation.box(),
+                 trimesh.creation.annulus(0.3, 0.6, 0.4, sections=24)):
+        v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+        tri = v[f]
+        p = np.vstack([rng.normal(size=(2000, 3)) * 0.6, v, tri.mean(axis=1), tri[:, :2].mean(axis=1),
+                       tri[:, :2].mean(axis=1) + 1e-3 * rng.normal(size=(len(f), 3))])
+        s, _, c, n = igl.signed_distance(p, v, f, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+        distance = MeshDistance(v, f, "pseudonormal")
+        mine, closest, normal = distance.signed(p)
+        np.testing.assert_array_equal(mine, s)
+        np.testing.assert_array_equal(closest, c)
+        np.testing.assert_allclose(normal, n, rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(distance(p), s)
+
+
 def test_eikonal_loss_and_its_gradient():
     grid = SDFGrid.from_function(sphere_sdf((0.5, 0.5, 0.5), 0.3), 32)
     assert eikonal_loss(grid).numpy()[0] < 1e-3

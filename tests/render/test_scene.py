@@ -200,3 +200,23 @@ def test_scene_runs_end_to_end(name, tmp_path):
     for png in ("after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png"):
         assert read_image(tmp_path / png).std() > 0.01
     assert {p: p.read_bytes() for p in ASSETS.iterdir()} == before  # inputs untouched
+
+
+def test_exr_textures_with_one_thread_are_refused_not_waited_on(tmp_path, monkeypatch):
+    """Mitsuba 3.9 reads and writes OpenEXR through a thread pool that waits forever when Dr.Jit
+    has one thread (``CM_MITSUBA_THREADS=1``, as the batch runner sets for one core per case):
+    such a scene is refused with the fix instead."""
+    import drjit as dr
+
+    from cm_mitsuba.io.files import write_image
+
+    write_image(tmp_path / "tex.exr", np.full((4, 4, 3), 0.5, np.float32), bits=32)
+    (tmp_path / "scene.xml").write_text("""<scene version="3.0.0">
+    <shape type="rectangle"><bsdf type="principled">
+        <texture type="bitmap" name="base_color"><string name="filename" value="tex.exr"/></texture>
+    </bsdf></shape>
+</scene>""")
+    assert load_scene(tmp_path / "scene.xml") is not None       # with the default threads it loads
+    monkeypatch.setattr(dr, "thread_count", lambda: 1)
+    with pytest.raises(SpecError, match=r"OpenEXR textures \(tex.exr\).*CM_MITSUBA_THREADS to 2"):
+        load_scene(tmp_path / "scene.xml")

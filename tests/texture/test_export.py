@@ -383,3 +383,46 @@ def test_structural_check_finds_a_constant_channel_under_a_factor_of_one(cube_un
     with pytest.raises(Failure, match="roughness 0.6 everywhere .* write roughnessFactor 0.6"):
         export_glb(tmp_path / "bad.glb", r.vertices, r.faces, reg, flat, baked.uv, baked.image)
     assert not (tmp_path / "bad.glb").exists()
+
+
+def test_surface_that_is_the_originals_shades_with_its_normals(tmp_path):
+    """The GLB's normals: M_o's own at the preserved faces (the file's where it has them), M_o's
+    interpolated ones on new surface lying on M_o (re-made faces a few degrees off, whose own
+    normals shaded a darker ring beside the material boundary), the fused mesh's own where the new
+    surface leaves M_o."""
+    import trimesh
+
+    from cm_mitsuba.mesh.core import vertex_normals
+    from cm_mitsuba.texture.export import shading_normals
+    from cm_mitsuba.texture.regions import closest_surface_points
+
+    ball = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(ball.vertices, np.float64), np.asarray(ball.faces, np.int64)
+    cap = np.flatnonzero(v[f].mean(axis=1)[:, 2] > 0.75)
+    fv, ff = trimesh.remesh.subdivide(v, f, face_index=cap)     # midpoints on M_o's flat faces
+    fv = np.array(fv)
+    top = len(v) + int(np.argmax(fv[len(v):, 2]))
+    fv[top] *= 1.1                                             # one new vertex well off M_o
+    rng = np.random.default_rng(0)
+    authored = vertex_normals(v, f) + 0.05 * rng.normal(size=v.shape)
+    authored /= np.linalg.norm(authored, axis=1, keepdims=True)
+    for file_normals in (None, authored):
+        original = TexturedMesh(v, f, normals=file_normals)
+        theirs = vertex_normals(v, f) if file_normals is None else file_normals
+        regions = texture_regions(fv, ff, original)
+        assert len(regions.new_faces) == 4 * len(cap)
+        n = shading_normals(fv, ff, regions, original, within=0.002 * 2 * np.sqrt(3))
+        own = vertex_normals(fv, ff)
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+        kept = np.unique(ff[regions.preserved_faces])
+        np.testing.assert_array_equal(n[kept], theirs[kept])      # exactly M_o's, even at the boundary
+        new = np.setdiff1d(np.unique(ff[regions.new_faces]), np.r_[kept, top])
+        # what M_o's surface shows at those points: its normals interpolated across its faces
+        face, bary, _ = closest_surface_points(fv[new], v, f)
+        expected = np.einsum("nk,nkc->nc", bary, theirs[f[face]])
+        expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+        angle = lambda a, b: np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1, 1)))  # noqa: E731
+        away = ~np.isin(new, ff[np.any(ff == top, axis=1)])      # not beside the raised vertex
+        assert angle(own[new[away]], expected[away]).max() > 1.0  # the re-made faces' own normals differ
+        assert angle(n[new[away]], expected[away]).max() < 1e-4
+        assert angle(n[top:top + 1], own[top:top + 1])[0] < 1e-4  # off M_o: its own

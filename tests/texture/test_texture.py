@@ -6,6 +6,8 @@ thresholds leave a margin over the values measured at that length.
 """
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -136,6 +138,13 @@ def test_metrics_behave():
     pts = rng.random((400, 3))
     assert detail_kept(pts, a, a) == pytest.approx(1.0)
     assert detail_kept(pts, a, np.full_like(a, 0.3)) == pytest.approx(0.0)
+    # colours whose lightness varies by less than one just-noticeable difference have no detail to
+    # keep: the ratio would divide by gradients nobody sees (any result scores anything)
+    faint = 0.6 + 0.002 * rng.standard_normal((400, 1)).repeat(3, axis=1)
+    with pytest.raises(ValueError, match="no visible detail"):
+        detail_kept(pts, faint, faint + 0.01 * rng.standard_normal(faint.shape))
+    report = texture_report(pts, faint, faint, pts, a)
+    assert report["detail_kept"] is None and json.dumps(report)
 
 
 @pytest.mark.parametrize("bad, match", [
