@@ -63,7 +63,8 @@ def run_case(folder: Path, overrides: dict, out: Path, spp: int) -> dict:
 def summary(per_case: dict) -> dict:
     out = {}
     for key, _, magnitude, lower in FIGURES:
-        values = {c: f[key] for c, f in per_case.items() if np.isfinite(f.get(key, np.nan))}
+        # None / NaN: undefined for that case (detail kept on a part without visible detail)
+        values = {c: f[key] for c, f in per_case.items() if f.get(key) is not None and np.isfinite(f[key])}
         if not values:
             continue
         judged = {c: abs(v) if magnitude else v for c, v in values.items()}
