@@ -1,17 +1,15 @@
 """Shared pytest set-up: cm_mitsuba first (it picks libLLVM before Dr.Jit starts)."""
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 import cm_mitsuba  # noqa: F401  (must precede drjit / mitsuba)
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 # the folders mirror the package's subpackages; shared helpers (meshes.py) live here
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-SHARED_MESHES = Path(os.environ.get("CM_MITSUBA_SHARED_MESHES", ROOT.parent / "shared" / "meshes"))
+from meshes import SHARED_MESHES  # noqa: E402
 
 
 @pytest.fixture

@@ -1,8 +1,15 @@
-"""Small test meshes as ``(vertices (V,3) float64, faces (F,3))``, shared by the test folders."""
+"""Small test meshes as ``(vertices (V,3) float64, faces (F,3))``, shared by the test folders,
+and where the real ones are (``SHARED_MESHES``)."""
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import numpy as np
 import trimesh
+
+#: the folder of real evaluation meshes beside the project (tests that need it skip without it)
+SHARED_MESHES = Path(os.environ.get("CM_MITSUBA_SHARED_MESHES", Path(__file__).resolve().parents[2] / "shared" / "meshes"))
 
 
 def ball(radius, centre, subdivisions=2) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from meshes import SHARED_MESHES
 
 nbformat = pytest.importorskip("nbformat", reason="notebook tests need nbformat (pip install -e .[test])")
 nbclient = pytest.importorskip("nbclient", reason="notebook tests need nbclient (pip install -e .[test])")
@@ -19,7 +20,7 @@ pytest.importorskip("ipykernel", reason="notebook tests need ipykernel (pip inst
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 NAMES = ["01_insert", "02_delete", "03_texture_harmonization", "04_drag", "05_scene_editing"]
 #: notebooks whose scene uses the real meshes beside the project (skipped without them)
-SHARED = {"05_scene_editing": Path(__file__).resolve().parents[2] / "shared" / "meshes"}
+SHARED = {"05_scene_editing": SHARED_MESHES}
 
 
 def _repo_files() -> dict[str, int]:

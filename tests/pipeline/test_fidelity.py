@@ -1,8 +1,11 @@
 """The fidelity suite and the batch runner: metrics read from files, failures isolated, Ray and not.
 
-The quick subset (three cases, fast settings) runs once for the module through
-``bench/fidelity.py`` (so the batch runner, the metrics and the report all run for real);
-the other tests reuse its case folders, copying them before corrupting anything.
+One case of the quick subset (the built-in cube, fast settings) runs once for the module
+through ``bench/fidelity.py --quick --cases`` (so the batch runner, the metrics and the report
+all run for real); the other tests reuse its case folder, copying it before corrupting
+anything. The subset's cases on real meshes (Spot, the torus) add meshes, not code paths, and
+~60 s each to the test run: the pipeline runs on real meshes in tests/pipeline/test_pipeline.py
+and notebooks/05, and the suite itself measures them (bench/fidelity.py).
 """
 from __future__ import annotations
 
@@ -24,13 +27,15 @@ from cm_mitsuba.fidelity.report import value
 from cm_mitsuba.io.files import load_glb_parts, load_mesh, load_object, write_json, write_mesh
 
 ROOT = Path(__file__).resolve().parents[2]
+#: the quick subset's cases this module runs
+TESTED = ("cube-0",)
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("fidelity")
     run = subprocess.run([sys.executable, str(ROOT / "bench" / "fidelity.py"), "--quick", "--fast", "--no-ray",
-                          "--out", str(out)], capture_output=True, text=True, timeout=900)
+                          "--cases", *TESTED, "--out", str(out)], capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
     return out, json.loads(run.stdout.strip().splitlines()[-1])
 
@@ -38,6 +43,8 @@ def quick(tmp_path_factory):
 def test_cases_cover_the_suite(shared_meshes):
     cases = suite_cases(shared_meshes)
     assert len(cases) >= 40
+    assert [c.name for c in suite_cases(shared_meshes, quick=True)] == sorted(QUICK, key=[c.name for c in cases].index)
+    assert set(TESTED) <= set(QUICK)
     assert {c.mesh for c in cases} >= {"spot", "bob", "fish", "torus", "penguin", "cube", "capsule"}
     assert {c.kind for c in cases if c.kind} == {"cylinder", "cone", "sphere", "box", "handle"}
     assert {c.spot for c in cases} >= {"convex", "concave", "thin", "seam", "protrusion"}
@@ -51,12 +58,12 @@ def test_cases_cover_the_suite(shared_meshes):
 
 def test_quick_suite_writes_its_report(quick):
     out, result = quick
-    assert result["cases"] == 3 and set(result["metrics"]) >= {"geometry.band_normal_p95", "texture.seam_de_median",
+    assert result["cases"] == len(TESTED) and set(result["metrics"]) >= {"geometry.band_normal_p95", "texture.seam_de_median",
                                                               "quality.niqe_after", "peak_rss_mb"}
     summary = json.loads((out / "cases" / "summary.json").read_text())
-    assert [r["name"] for r in summary["records"]] and {r["name"] for r in summary["records"]} == set(QUICK)
+    assert [r["name"] for r in summary["records"]] and {r["name"] for r in summary["records"]} == set(TESTED)
     page = (out / "cases" / "index.html").read_text()
-    assert all(name in page for name in QUICK) and "<script>" in page and "fidelity_row.png" in page
+    assert all(name in page for name in TESTED) and "<script>" in page and "fidelity_row.png" in page
     for record in summary["records"]:
         assert record["status"] in ("ok", "rejected"), record
         folder = Path(record["folder"])

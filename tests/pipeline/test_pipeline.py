@@ -24,16 +24,7 @@ def _small(spec: EditSpec, size: int = 96) -> EditSpec:
     return spec
 
 
-def test_cli_edit_json_and_exit_codes(tmp_path, capsys):
-    spec = json.loads((SCENES / "insert" / "edit.json").read_text())
-    spec.update(mesh=str(SCENES / "assets" / "cube.obj"), scene="", camera={"width": 64, "height": 64})
-    path = tmp_path / "edit.json"
-    path.write_text(json.dumps(spec))
-    assert main(["edit", str(path), "--out", str(tmp_path / "out"), "--fast", "--quiet", "--json"]) == 0
-    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    # harmonisation never makes the seam worse (next to it, new surface on M_o keeps M_o's texture)
-    texture = report["stages"]["texture"]
-    assert texture["seam_de2000_median_after"] <= texture["seam_de2000_median_before"] + 1e-9
+def test_cli_edit_exit_codes(tmp_path, capsys):
     assert main(["edit", str(tmp_path / "missing.json")]) == 2
     assert "edit spec not found" in capsys.readouterr().err
 
@@ -112,9 +103,10 @@ def test_unreachable_service(tmp_path):
         run_edit(spec, tmp_path / "out", **FAST)
 
 
-@pytest.mark.parametrize("folder, name", [("spot", "spot_triangulated.obj"), ("bob", "bob_tri.obj"),
-                                          ("od_fish", "fish.obj")])
-def test_cli_edit_on_real_meshes(shared_meshes, folder, name, tmp_path):
+# Spot is edited in a scene by notebooks/05 and measured by the fidelity suite, so it is not run
+# a third time here.
+@pytest.mark.parametrize("folder, name", [("bob", "bob_tri.obj"), ("od_fish", "fish.obj")])
+def test_cli_edit_on_real_meshes(shared_meshes, folder, name, tmp_path, capsys):
     src = shared_meshes / folder
     work = tmp_path / folder
     shutil.copytree(src, work)  # the shared folder is read-only; inputs must stay untouched anyway
@@ -123,9 +115,14 @@ def test_cli_edit_on_real_meshes(shared_meshes, folder, name, tmp_path):
             "origin": [2.5, 1.5, 2.5]}, "fusion": {"kind": "cylinder", "size": 0.12}}
     path = tmp_path / "edit.json"
     path.write_text(json.dumps(spec))
-    assert main(["edit", str(path), "--out", str(tmp_path / "out"), "--fast", "--quiet"]) == 0
+    assert main(["edit", str(path), "--out", str(tmp_path / "out"), "--fast", "--quiet", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert printed == report        # --json prints the report the run wrote
     assert report["stages"]["geometry"]["watertight"]
+    # harmonisation never makes the seam worse (next to it, new surface on M_o keeps M_o's texture)
+    texture = report["stages"]["texture"]
+    assert texture["seam_de2000_median_after"] <= texture["seam_de2000_median_before"] + 1e-9
     assert {p.name: p.read_bytes() for p in work.iterdir()} == before
 
 

@@ -16,6 +16,7 @@ from cm_mitsuba.io.files import read_image
 from cm_mitsuba.pipeline.run import run_edit
 from cm_mitsuba.render.scene import load_scene, object_mask, scene_object, shape_elements
 from cm_mitsuba.spec import SpecError, load_spec, spec_from_dict
+from meshes import SHARED_MESHES
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 ASSETS = SCENES / "assets"
@@ -168,9 +169,8 @@ def test_edit_one_object_of_a_scene_end_to_end(scene_dir, tmp_path, capsys):
 
 def test_example_scenes_load_and_name_their_objects():
     scenes = Path(__file__).resolve().parents[2] / "scenes"
-    shared = Path(__file__).resolve().parents[3] / "shared" / "meshes"
-    if not shared.is_dir():
-        pytest.skip(f"{shared} not found: the example scenes use the shared meshes")
+    if not SHARED_MESHES.is_dir():
+        pytest.skip(f"{SHARED_MESHES} not found: the example scenes use the shared meshes")
     for name in ("spot_and_bob", "still_life"):
         spec = load_spec(scenes / name / "edit.json")
         obj = scene_object(spec.scene, spec.object, spec.scene_params)
