@@ -137,7 +137,7 @@ class _Cloud:
 # Robust symmetric ICP in normalised coordinates
 # ----------------------------------------------------------------------------------------
 
-def _umeyama(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+def umeyama(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Weighted least-squares similarity (s, R, t) with ``s R x + t ~ y`` (Umeyama 1991)."""
     w = w / w.sum()
     mx, my = w @ x, w @ y
@@ -226,7 +226,7 @@ def _coarse_icp(src: _Cloud, tgt: _Cloud, rot: np.ndarray, i_src, i_tgt, trim: f
     s, t = 1.0, np.zeros(3)
     for width in np.geomspace(0.5, cap, iterations):
         x, y, _, w, _ = _pairs(src, tgt, s, rot, t, i_src, i_tgt, trim, width)
-        s, rot, t = _umeyama(x, y, w)
+        s, rot, t = umeyama(x, y, w)
     d_all = _pairs(src, tgt, s, rot, t, i_src, i_tgt, trim, cap)[4]
     return _truncated_error(d_all, cap), s, rot, t
 

@@ -18,6 +18,7 @@ only.  Everything is numpy/scipy/trimesh/skimage/igl; no Dr.Jit.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import trimesh
@@ -26,7 +27,7 @@ from scipy.sparse import csgraph
 from skimage import measure
 
 from ..errors import BadInput
-from ..fields.sdfgrid import narrow_band_distance, signed_distance
+from ..fields.sdfgrid import MeshDistance, narrow_band_distance, signed_distance
 from ..mesh import objects
 from ..mesh.core import checked_arrays, signed_volume, vertex_normals
 from ..spec import Operation
@@ -74,6 +75,26 @@ def bounding_diagonal(vertices: np.ndarray) -> float:
 def mesh_signed_distance(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Signed distance (negative inside) from ``points`` (N,3) to a closed mesh."""
     return signed_distance(vertices, faces, points, "pseudonormal")
+
+
+#: a signed distance (N,3) -> (N,) evaluated exactly at any point, not sampled on a grid
+Field = Callable[[np.ndarray], np.ndarray]
+
+
+def exact_distance(vertices: np.ndarray, faces: np.ndarray) -> Field:
+    """A closed mesh's exact signed distance (pseudonormal sign); its tree is built on first use."""
+    tree: list[MeshDistance] = []
+
+    def distance(points: np.ndarray) -> np.ndarray:
+        if not tree:
+            tree.append(MeshDistance(vertices, faces, sign="pseudonormal"))
+        return tree[0](np.asarray(points, np.float64))
+    return distance
+
+
+def exact_union(body: Field, part: "Primitive", k: float) -> Field:
+    """The exact field of ``body`` smooth-unioned with ``part`` (radius ``k``), as :func:`smooth_union`."""
+    return lambda x: smooth_union(body(x), part.signed_distance(x), k)
 
 
 def _volume_centroid(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -508,6 +529,11 @@ class ProceduralEdit:
     ``reference_sdf``    :class:`DistanceGrid` that M_e was extracted from.
     ``mismatch``         how M_e was perturbed on purpose: ``{'mode': 'none'|'offset'|'scale',
                          'offset': distance, 'offset_frac': distance / diagonal, 'scale': s}``.
+    ``exact``            the signed distance M_e's grid samples, evaluated exactly at any
+                         point (M_o's own facets, the part's edges, the fillet), perturbation
+                         included; ``None`` where it is not known. M_e is its marching-cubes
+                         approximation: what a perfect fusion reproduces, M_e within the
+                         re-meshing's error (the fidelity suite scores both).
     ===================  ================================================================
     """
 
@@ -520,6 +546,7 @@ class ProceduralEdit:
     edit_radius: float
     reference_sdf: DistanceGrid
     mismatch: dict = field(default_factory=lambda: {"mode": "none", "offset": 0.0, "offset_frac": 0.0, "scale": 1.0})
+    exact: Field | None = None
 
     @property
     def diagonal(self) -> float:
@@ -581,7 +608,8 @@ def insertion(vertices, faces, kind: str = "cylinder", point: SurfacePoint | Non
     sdf = body.union(prim, blend * diag)
     reach = np.linalg.norm(region[0] - at.point, axis=1).max()
     return ProceduralEdit((v, f), region, sdf.extract(), Operation.INSERT, at, prim,
-                          float(reach + 2 * blend * diag + 2 * sdf.spacing), sdf)
+                          float(reach + 2 * blend * diag + 2 * sdf.spacing), sdf,
+                          exact=exact_union(exact_distance(v, f), prim, blend * diag))
 
 
 def deletion(vertices, faces, kind: str = "sphere", point: SurfacePoint | None = None, size: float = 0.12,
@@ -619,7 +647,7 @@ def deletion(vertices, faces, kind: str = "sphere", point: SurfacePoint | None =
     cutter = Primitive("cylinder", at.point, bump.rotation, float(q[:, 2].max() + 0.02 * diag), width, depth)
     reach = np.hypot(width, max(cutter.height, depth))
     return ProceduralEdit(original, cutter.mesh(64), reference_sdf.extract(), Operation.DELETE, at, bump,
-                          float(reach + 2 * reference_sdf.spacing), reference_sdf)
+                          float(reach + 2 * reference_sdf.spacing), reference_sdf, exact=exact_distance(v, f))
 
 
 def mismatched(edit: ProceduralEdit, offset_frac: float = 0.01, mode: str = "offset") -> ProceduralEdit:
@@ -636,17 +664,20 @@ def mismatched(edit: ProceduralEdit, offset_frac: float = 0.01, mode: str = "off
         raise ProceduralError(f"|offset_frac| must lie in (0, {MAX_OFFSET_FRAC}] (a fraction of the diagonal), "
                               f"got {offset_frac}")
     offset = offset_frac * edit.diagonal
+    exact = edit.exact
     if mode == "offset":
         reference, scale = edit.reference_sdf.extract(level=offset), 1.0
+        moved = None if exact is None else (lambda x: exact(x) - offset)
     elif mode == "scale":
         centre = _volume_centroid(*edit.original)
         scale = 1.0 + offset / float(np.median(np.linalg.norm(edit.reference[0] - centre, axis=1)))
         reference = ((edit.reference[0] - centre) * scale + centre, edit.reference[1].copy())
+        moved = None if exact is None else (lambda x: scale * exact((np.asarray(x) - centre) / scale + centre))
     else:
         raise ProceduralError(f"mode must be 'offset' or 'scale', got {mode!r}")
     info = {"mode": mode, "offset": offset, "offset_frac": offset_frac, "scale": scale}
     return ProceduralEdit(edit.original, edit.region, reference, edit.operation, edit.seam_hint, edit.part,
-                          edit.edit_radius, edit.reference_sdf, info)
+                          edit.edit_radius, edit.reference_sdf, info, moved)
 
 
 # ----------------------------------------------------------------------------------------

@@ -24,6 +24,13 @@ Geometry (all lengths relative to M_o's bounding-box diagonal):
 * ``reference_ring_deviation`` (degrees): M_o's faces in the band's outer fifth (0.8-1 eps1 from
   V_in, where the result must be M_o) against M_e's normals: how far the reference itself is
   from M_o where it should coincide with it, a floor under the band figures.
+* ``exact_normal_p95`` / ``_mean`` (degrees): the shape a perfect result would have, scored as
+  the result is: the band's samples moved onto the exact field the procedural edit's M_e was
+  re-meshed from (M_o's own facets, the part's edges, the fillet; the alignment's residual
+  similarity applied), with that field's normals, against M_e's interpolated normals
+  (:func:`exact_figures`). The re-meshing rounds the part's edges and M_e's smooth normals are
+  not M_o's facets, so even a perfect result does not score 0: the band figures' floor for
+  results that follow the edit's true shape. NaN without a procedural lifter or for a drag.
 * ``dihedral_seam_max``: largest dihedral angle of the result within 2% of V_in, next to
   ``reference_dihedral_seam_max``, M_e's own there, and the Boolean's.
 * ``coincident_deviation_mean``: where M_e coincides with M_o inside the band (within 0.2% of
@@ -83,7 +90,7 @@ from ..mesh.core import signed_volume
 from ..io.color import delta_e2000, lab_from_srgb
 from ..io.files import InputError, load_glb_parts, load_mesh, read_image
 from ..mesh.core import closest_points, sample_surface, verbatim_faces, vertex_normals
-from ..geometry.metrics import band_faces, band_figures, dihedral_angles
+from ..geometry.metrics import angles_between, band_faces, band_figures, dihedral_angles
 from ..mesh.checks import mesh_validity
 from ..mesh.objects import TexturedMesh
 from ..texture.seam import closeup_views, render_closeups, seam_figures
@@ -156,6 +163,11 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
     out["reference_ring_deviation"] = band_figures(v_o, f_o, ring, (ref_v, ref_f, ref_n), orig,
                                                    samples // 4, seed)["normal_mean"]
 
+    exact = exact_reference(files, original)
+    band = band_faces(fused.vertices, fused.faces, seam, eps1)
+    out.update({f"exact_{k}": val for k, val in
+                exact_figures(fused.vertices, fused.faces, band, exact, (ref_v, ref_f, ref_n), samples, seed).items()})
+
     tree = cKDTree(seam)
     for name, (v, f) in (("", (fused.vertices, fused.faces)), ("boolean_", (boolean.vertices, boolean.faces)),
                          ("reference_", (ref_v, ref_f))):
@@ -166,6 +178,57 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
         out[f"{name}dihedral_band_p95"] = float(np.percentile(angles.degrees[in_band], 95)) if in_band.any() else 0.0
     out["removed_volume"] = 1.0 - signed_volume(fused.vertices, fused.faces) / signed_volume(v_o, f_o)
     return out
+
+
+def exact_reference(files: CaseFiles, original: TexturedMesh):
+    """The exact field (N,3) -> (N,) of the run's procedural edit in ``aligned.ply``'s frame, or
+    ``None`` (another lifter, an edit whose exact field is not known, a reference that is not the
+    build's). The build is re-made from the spec in ``report.json`` (it is deterministic); the
+    alignment's residual similarity is fitted on the reference's vertices, which ``aligned.ply``
+    keeps in order."""
+    from ..edit.align import umeyama
+    from ..edit.backends.procedural import ProceduralConfig, build
+    from ..spec import spec_from_dict
+
+    spec = spec_from_dict(json.loads(files.report.read_text())["spec"])
+    if spec.lifter.name != "procedural":
+        return None
+    built = build(original, spec, ProceduralConfig.of(spec, spec.lifter.options))
+    exact, truth = built.edits[-1].exact, np.asarray(built.reference.vertices, np.float64)
+    aligned = np.asarray(load_mesh(files.reference).vertices, np.float64)
+    if exact is None or aligned.shape != truth.shape:
+        return None
+    scale, rot, shift = umeyama(truth, aligned, np.ones(len(truth)))
+    return lambda x: scale * exact(((np.asarray(x, np.float64) - shift) @ rot) / scale)
+
+
+def _unit_gradient(field, points: np.ndarray, h: float) -> np.ndarray:
+    """Central differences of ``field`` at ``points`` (N,3), normalised."""
+    g = np.stack([(field(points + h * e) - field(points - h * e)) / (2 * h) for e in np.eye(3)], axis=1)
+    return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+
+
+def exact_figures(v, f, band, exact, reference, samples: int = 20_000, seed: int = 0) -> dict:
+    """A perfect result's band figures: ``band_figures``' ``normal_p95`` / ``normal_mean`` of the
+    surface ``exact`` (a signed distance, (N,3) -> (N,)) over the band of the result ``v, f``.
+
+    The band's area-uniform samples (the same as :func:`band_figures` takes) are moved onto
+    ``exact``'s zero set by Newton steps; there ``exact``'s own normal (central differences at
+    1e-5 of the diagonal) is compared with the reference's interpolated vertex normal at the
+    closest point. NaN figures when ``exact`` is ``None`` or the band empty.
+    """
+    from ..mesh.remesh import project_to_sdf
+
+    nan = float("nan")
+    if exact is None or not band.any():
+        return {"normal_p95": nan, "normal_mean": nan}
+    ref_v, ref_f, ref_n = reference
+    h = 1e-5 * float(np.linalg.norm(v.max(0) - v.min(0)))
+    points = sample_surface(v, f[band], samples, seed).points
+    on = project_to_sdf(points, exact, lambda p: _unit_gradient(exact, p, h), steps=5)
+    c = closest_points(on, ref_v, ref_f)
+    dev = angles_between(_unit_gradient(exact, on, h), np.einsum("nk,nkd->nd", c.bary, ref_n[ref_f[c.face]]))
+    return {"normal_p95": float(np.percentile(dev, 95)), "normal_mean": float(dev.mean())}
 
 
 # ----------------------------------------------------------------------------------------

@@ -26,6 +26,8 @@ HEADLINE = (
     ("geometry.verbatim_far", "verbatim far faces", "low"),
     ("geometry.band_normal_p95", "band normal dev p95 (deg)", "high"),
     ("geometry.band_normal_mean", "band normal dev mean (deg)", "high"),
+    ("geometry.exact_normal_p95", "the same for the exact shape (the floor), p95", "info"),
+    ("geometry.exact_normal_mean", "the same for the exact shape (the floor), mean", "info"),
     ("geometry.band_chamfer_ratio", "band Chamfer / Boolean's", "high"),
     ("geometry.dihedral_seam_max", "seam dihedral max (deg)", "high"),
     ("geometry.reference_dihedral_seam_max", "M_e's seam dihedral max (deg)", "info"),

@@ -107,7 +107,7 @@ COINCIDENT = 0.002
 COINCIDENT_DEGREES = 5.0
 
 
-def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def angles_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Degrees between rows of two arrays of vectors (not necessarily unit)."""
     a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-300)
     b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-300)
@@ -150,13 +150,13 @@ def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: i
     n = face_normals(v, fb)[s.faces]
     c = closest_points(s.points, ref_v, ref_f)
     dist, face, bary, on_ref = c.distance, c.face, c.bary, c.point
-    dev = _angles(n, np.einsum("nk,nkd->nd", bary, ref_n[ref_f[face]]))
+    dev = angles_between(n, np.einsum("nk,nkd->nd", bary, ref_n[ref_f[face]]))
     c_o = closest_points(on_ref, o_v, o_f)
     d_eo, face_o = c_o.distance, c_o.face
     o_n = face_normals(o_v, o_f)[face_o]
     near = d_eo < COINCIDENT * diag
-    same = near & (_angles(face_normals(ref_v, ref_f)[face], o_n) < COINCIDENT_DEGREES)
-    to_original = _angles(n, o_n)
+    same = near & (angles_between(face_normals(ref_v, ref_f)[face], o_n) < COINCIDENT_DEGREES)
+    to_original = angles_between(n, o_n)
 
     def mean_over(where: np.ndarray) -> float:
         return float(to_original[where].mean()) if where.sum() >= 20 else nan

@@ -48,6 +48,18 @@ def new_vertices(result: manifold3d.Manifold, *inputs) -> int:
     return sum(tuple(x) not in known for x in result.to_mesh().vert_properties[:, :3])
 
 
+def assert_exact_field(e, grid_level=None):
+    """``e.exact`` is the field M_e was meshed from: M_e lies within half a cell of its zero set
+    and, with ``grid_level``, the grid holds its values (less that level) wherever it is exact."""
+    g = e.reference_sdf
+    assert np.abs(e.exact(e.reference[0])).max() < 0.5 * g.spacing
+    if grid_level is not None:
+        values = g.values.ravel()
+        exact_there = np.flatnonzero(np.abs(values) < 0.5 * g.band)
+        pick = exact_there[:: max(1, len(exact_there) // 2000)]
+        np.testing.assert_allclose(e.exact(g.points()[pick]), values[pick] - grid_level, rtol=0, atol=1e-9 * e.diagonal)
+
+
 # --- built-in objects -------------------------------------------------------------------
 
 @pytest.mark.parametrize("make", [lambda: objects.sphere(3), lambda: objects.capsule(),
@@ -129,6 +141,7 @@ def test_insertion_case(name):
     far = two_sided_far(e, e.original, e.reference)
     assert far.max() < 0.004 and far.mean() < 0.001, (far.max(), far.mean())
     assert np.abs(e.reference_sdf.sample(ve)).max() < 0.05 * e.reference_sdf.spacing  # M_e = its grid's zero set
+    assert_exact_field(e, grid_level=0.0)
     tip = np.abs(P.mesh_signed_distance(*e.reference, e.part.tip_points()))
     assert tip.max() < 1.5 * e.reference_sdf.spacing, tip
     assert P.mesh_signed_distance(*e.original, e.part.tip_points()).min() > 0.1 * e.part.height
@@ -175,6 +188,7 @@ def test_bump_delete():
     assert new_vertices(cut, e.original, e.region) >= 16
     shared = len({tuple(x) for x in e.original[0]} & {tuple(x) for x in e.reference[0]})
     assert shared < 0.01 * len(e.reference[0])
+    assert_exact_field(e)       # the body's exact distance (M_e is re-meshed from a shifted resampling)
 
 
 # --- mismatched references ---------------------------------------------------------------
@@ -190,6 +204,9 @@ def test_mismatched_reference(name):
     shift = P.mesh_signed_distance(*base.reference, e.reference[0]) / e.diagonal
     np.testing.assert_allclose(np.median(shift), 0.01, rtol=0.1)
     assert (shift > 0.005).mean() > 0.9
+    # the exact field moves with M_e: offset (its grid re-extracted at that level) or scaled
+    assert_exact_field(e, grid_level=e.mismatch["offset"] if e.mismatch["mode"] == "offset" else None)
+    assert np.median(np.abs(base.exact(e.reference[0]))) > 0.005 * e.diagonal
 
 
 def test_mismatched_rejects_bad_arguments():

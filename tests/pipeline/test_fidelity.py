@@ -72,6 +72,7 @@ def test_quick_suite_writes_its_report(quick):
         assert set(record["stages"]) >= {"render", "geometry", "texture"}
         g = record["metrics"]["geometry"]
         assert g["verbatim_far"] == 1.0 and g["far_faces"] > 0
+        assert 0 < g["exact_normal_mean"] <= g["exact_normal_p95"] < 45      # the procedural edit's floor
         assert g["boolean_band_normal_p95"] > g["band_normal_p95"] or record["status"] == "rejected"
 
 
@@ -150,6 +151,40 @@ def test_texture_metrics_read_the_glb(quick, tmp_path):
     (folder / "fused.glb").write_bytes(scene.export(file_type="glb"))
     inverted = FM.seam_figures(FM.render_closeups(load_glb_parts(folder / "fused.glb"), original, views, spp=8))
     assert inverted["seam_de_median"] > good["seam_de_median"] + 5
+
+
+def test_exact_figures_score_the_true_shape_against_the_reference():
+    """The floor under the band figures: a shape's exact surface scored against re-meshings of it.
+    A fine re-meshing of a sphere scores ~0; marching cubes round a box's edges, so against a
+    coarse re-meshing even the true box is far off there, less against a finer one."""
+    import trimesh
+    from skimage import measure
+
+    def box_distance(x):
+        q = np.abs(x) - 1.0
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+    def remeshed(distance, cells):
+        axis = np.linspace(-1.5, 1.5, cells + 1)
+        grid = distance(np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3))
+        rv, rf, _, _ = measure.marching_cubes(grid.reshape((cells + 1,) * 3), 0.0, spacing=(3.0 / cells,) * 3)
+        mesh = trimesh.Trimesh(rv - 1.5, rf)
+        return np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(mesh.vertex_normals)
+
+    ball = trimesh.creation.icosphere(subdivisions=5)
+    sphere_ref = (np.asarray(ball.vertices), np.asarray(ball.faces), np.asarray(ball.vertex_normals))
+    v, f = trimesh.creation.icosphere(subdivisions=3).vertices, trimesh.creation.icosphere(subdivisions=3).faces
+    sphere = FM.exact_figures(np.asarray(v), np.asarray(f), np.ones(len(f), bool),
+                              lambda x: np.linalg.norm(x, axis=1) - 1.0, sphere_ref, samples=4000)
+    assert sphere["normal_p95"] < 0.5
+
+    box = trimesh.creation.box(extents=(2, 2, 2)).subdivide().subdivide().subdivide()
+    v, f, band = np.asarray(box.vertices), np.asarray(box.faces), np.ones(len(box.faces), bool)
+    coarse, fine = (FM.exact_figures(v, f, band, box_distance, remeshed(box_distance, n), samples=4000)
+                    for n in (12, 48))
+    assert coarse["normal_p95"] > 5.0 and coarse["normal_p95"] > fine["normal_p95"]
+    assert coarse["normal_mean"] > fine["normal_mean"]
+    assert np.isnan(FM.exact_figures(v, f, band, None, sphere_ref)["normal_p95"])
 
 
 def test_missing_files_are_named(tmp_path):

@@ -393,11 +393,11 @@ def _render_in_scene(spec: EditSpec, reference: TexturedMesh, spp: int) -> np.nd
 
 
 def _edit(original, region, reference_sdf: P.DistanceGrid, operation: Operation, at: P.SurfacePoint, part: P.Primitive,
-          blend: float) -> P.ProceduralEdit:
+          blend: float, exact: P.Field | None = None) -> P.ProceduralEdit:
     reference = reference_sdf.extract()
     reach = float(np.linalg.norm(region[0] - at.point, axis=1).max())
     return P.ProceduralEdit(original, region, reference, operation, at, part,
-                            reach + 2 * blend + 2 * reference_sdf.spacing, reference_sdf)
+                            reach + 2 * blend + 2 * reference_sdf.spacing, reference_sdf, exact=exact)
 
 
 # ----------------------------------------------------------------------------------------
@@ -411,10 +411,13 @@ def _insert(v, f, params, spec, diag):
     return [edit], None
 
 
-def _cut_step(v, f, body: P.DistanceGrid, cutter: P.Primitive, at, k: float) -> P.ProceduralEdit:
+def _cut_step(v, f, body: P.DistanceGrid, cutter: P.Primitive, at, k: float,
+              exact_body: P.Field | None = None) -> P.ProceduralEdit:
+    """``body`` cut by ``cutter``; ``exact_body``, the field ``body`` samples, gives the step's exact one."""
     cut = _smooth_cut(body.values, cutter.signed_distance(body.points()).reshape(body.values.shape), k)
+    exact = None if exact_body is None else (lambda x: _smooth_cut(exact_body(x), cutter.signed_distance(x), k))
     return _edit((v, f), cutter.mesh(64), P.DistanceGrid(cut, body.origin, body.spacing, body.band), Operation.DELETE,
-                 at, cutter, k)
+                 at, cutter, k, exact)
 
 
 def _delete(v, f, params, spec, diag, then_insert: bool = False):
@@ -425,13 +428,14 @@ def _delete(v, f, params, spec, diag, then_insert: bool = False):
     k = params.blend * diag
     extra = params.size * diag if then_insert else 0.0
     body = _grid(v, f, 0.06 * diag + k + extra, params.resolution, k)
-    steps = [_cut_step(v, f, body, cutter, at, k)]
+    steps = [_cut_step(v, f, body, cutter, at, k, P.exact_distance(v, f))]
     if then_insert:
         cut = steps[0]
         base = P.SurfacePoint(cutter.origin.copy(), cutter.rotation[:, 2].copy())
         prim = P.place_primitive(params.kind, *cut.reference, base, params.size * diag)
         sdf = cut.reference_sdf.union(prim, k)
-        steps.append(_edit(cut.reference, prim.mesh(), sdf, Operation.INSERT, base, prim, k))
+        steps.append(_edit(cut.reference, prim.mesh(), sdf, Operation.INSERT, base, prim, k,
+                           P.exact_union(cut.exact, prim, k)))
     return steps, None
 
 
