@@ -47,10 +47,59 @@ class AtlasTooSmallError(TextureDataError):
     """The new region's charts do not fit the requested atlas size."""
 
 
+#: One xatlas run, in a child process that leaves without destroying the atlas. Destroying an
+#: atlas joins xatlas' worker threads, and its task scheduler wakes them without holding their
+#: lock: a worker that was about to wait misses the wake-up and the join never returns (xatlas
+#: 0.0.11; the test suite once hung there, in ``xatlas::Destroy``, on a loaded 2-core machine).
+#: The child imports numpy and xatlas only (~0.25 s); arrays go both ways as ``.npz``.
+_XATLAS_CHILD = """
+import io, os, sys
+import numpy as np
+import xatlas
+args = np.load(io.BytesIO(sys.stdin.buffer.read()))
+atlas = xatlas.Atlas()
+atlas.add_mesh(args["v"], args["f"])
+pack = xatlas.PackOptions()
+pack.resolution, pack.padding, pack.bilinear = int(args["resolution"]), int(args["padding"]), True
+atlas.generate(pack_options=pack)
+out = {"size": np.array([atlas.width, atlas.height, atlas.atlas_count, atlas.chart_count], np.int64)}
+if atlas.atlas_count >= 1:
+    out["vmapping"], out["indices"], out["uvs"] = atlas[0]
+buffer = io.BytesIO()
+np.savez(buffer, **out)
+sys.stdout.buffer.write(buffer.getvalue())
+sys.stdout.flush()
+os._exit(0)
+"""
+
+
+def _xatlas_run(v: np.ndarray, f: np.ndarray, resolution: int, padding: int) -> dict:
+    """``size`` (width, height, atlas count, chart count) and, with an atlas, its first one's
+    ``vmapping`` / ``indices`` / ``uvs``, from one xatlas run in a child process (see above).
+    Its time limit is generous (xatlas charts ~3k faces a second on one of these cores)."""
+    import io
+    import subprocess
+    import sys
+
+    buffer = io.BytesIO()
+    np.savez(buffer, v=np.ascontiguousarray(v, np.float32), f=np.ascontiguousarray(f, np.uint32),
+             resolution=np.int64(resolution), padding=np.int64(padding))
+    limit = 60.0 + 3e-3 * len(f)
+    try:
+        run = subprocess.run([sys.executable, "-c", _XATLAS_CHILD], input=buffer.getvalue(), capture_output=True,
+                             timeout=limit)
+    except subprocess.TimeoutExpired:
+        raise TextureDataError(f"xatlas did not chart {len(f)} faces within {limit:.0f} s; bake fewer faces "
+                               "(a smaller new region) or report this with the mesh") from None
+    if run.returncode != 0:
+        last = (run.stderr.decode(errors="replace").strip().splitlines() or ["no message"])[-1]
+        raise TextureDataError(f"xatlas failed charting {len(f)} faces (exit {run.returncode}): {last}")
+    with np.load(io.BytesIO(run.stdout)) as data:
+        return {key: data[key] for key in data.files}
+
+
 def _xatlas_charts(v: np.ndarray, f: np.ndarray, size: int, padding: int) -> tuple[np.ndarray, int]:
     """Per-corner texel coordinates (F,3,2) (x right, y = image row) of an xatlas atlas within size²."""
-    import xatlas
-
     # xatlas treats the resolution as a target and overshoots it (by 30-40% on the suite's parts,
     # measured), and each try repeats the chart computation (~2 s for 13k faces). So the charts
     # are packed with 1.5x the gutter and the atlas is scaled down to fit when it overshoots by
@@ -58,29 +107,26 @@ def _xatlas_charts(v: np.ndarray, f: np.ndarray, size: int, padding: int) -> tup
     wide = int(np.ceil(1.5 * padding))
     request = int(size)
     for _ in range(4):
-        atlas = xatlas.Atlas()
-        atlas.add_mesh(np.ascontiguousarray(v, np.float32), np.ascontiguousarray(f, np.uint32))
-        pack = xatlas.PackOptions()
-        pack.resolution, pack.padding, pack.bilinear = request, wide, True
-        atlas.generate(pack_options=pack)
-        extent = max(atlas.width, atlas.height)
+        atlas = _xatlas_run(v, f, request, wide)
+        width, height, atlas_count, chart_count = (int(x) for x in atlas["size"])
+        extent = max(width, height)
         if extent == 0:
             raise TextureDataError("xatlas made no charts: every face to bake has zero area")
-        if atlas.atlas_count == 1 and extent * padding <= size * wide:
+        if atlas_count == 1 and extent * padding <= size * wide:
             break
         request = max(8, int(request * size / extent) - 1)
     else:
         raise AtlasTooSmallError(f"xatlas could not fit the charts into {size}² texels with padding {padding}; "
                                  "raise texture_size or lower padding")
-    vmapping, indices, uvs = atlas[0]
+    vmapping, indices, uvs = atlas["vmapping"], atlas["indices"], atlas["uvs"]
     indices = np.asarray(indices, np.int64).reshape(-1, 3)
     if not np.array_equal(np.asarray(vmapping, np.int64)[indices], f):
         raise TextureDataError("xatlas reordered or dropped faces; remove degenerate faces first")
     # The binding normalises by the atlas' own size, which may differ from the one requested.
-    texel = np.asarray(uvs, np.float64) * np.array([atlas.width, atlas.height], np.float64)
+    texel = np.asarray(uvs, np.float64) * np.array([width, height], np.float64)
     if extent > size:   # scaled about the texel centres: the half-texel margin at the border stays
         texel = 0.5 + (texel - 0.5) * ((size - 1) / (extent - 1))
-    return texel[indices], atlas.chart_count
+    return texel[indices], chart_count
 
 
 def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -98,6 +98,25 @@ def test_bake_fills_charts_and_samples_the_field(cube_union):
     assert beyond(no_gutter) < 0.5 * beyond(baked)
 
 
+def test_xatlas_runs_in_a_child_that_never_destroys_an_atlas(cube_union, monkeypatch):
+    """Destroying an xatlas atlas can wait forever on a worker thread that missed its wake-up (the
+    suite hung there once): the bake charts in a child process that exits without destroying it,
+    so this process never makes an atlas; a child that fails is named in one clear error."""
+    import xatlas
+
+    from cm_mitsuba.texture import bake
+
+    _, r, reg = cube_union
+    faces = r.faces[reg.new_faces]
+    field = _linear_field(r.vertices)
+    monkeypatch.setattr(xatlas, "Atlas", lambda *a, **k: pytest.fail("an xatlas atlas was made in this process"))
+    baked = bake_new_region(r.vertices, faces, field, texture_size=128, padding=4)
+    assert baked.charts >= 1 and baked.chart_mask.sum() > 2000
+    monkeypatch.setattr(bake, "_XATLAS_CHILD", "import sys; sys.stderr.write('charting exploded\\n'); sys.exit(3)")
+    with pytest.raises(TextureDataError, match=r"xatlas failed charting \d+ faces \(exit 3\): charting exploded"):
+        bake_new_region(r.vertices, faces, field, texture_size=128, padding=4)
+
+
 def test_bake_pbr_field_and_bad_inputs(cube_union):
     cube, r, reg = cube_union
     faces = r.faces[reg.new_faces]
