@@ -89,7 +89,7 @@ from ..mesh.checks import clean_mesh
 from ..mesh.core import signed_volume
 from ..io.color import delta_e2000, lab_from_srgb
 from ..io.files import InputError, load_glb_parts, load_mesh, read_image
-from ..mesh.core import closest_points, sample_surface, verbatim_faces, vertex_normals
+from ..mesh.core import closest_points, sample_surface, unit_rows, verbatim_faces, vertex_normals
 from ..geometry.metrics import angles_between, band_faces, band_figures, dihedral_angles
 from ..mesh.checks import mesh_validity
 from ..mesh.objects import TexturedMesh
@@ -151,9 +151,9 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
     out["verbatim_far"] = float(np.isin(np.flatnonzero(far), match).mean()) if far.any() else 1.0
 
     orig = (v_o, f_o)
+    bands = {name: band_faces(mesh.vertices, mesh.faces, seam, eps1) for name, mesh in (("", fused), ("boolean_", boolean))}
     for name, mesh in (("", fused), ("boolean_", boolean)):
-        band = band_faces(mesh.vertices, mesh.faces, seam, eps1)
-        figures = band_figures(mesh.vertices, mesh.faces, band, (ref_v, ref_f, ref_n), orig, samples, seed)
+        figures = band_figures(mesh.vertices, mesh.faces, bands[name], (ref_v, ref_f, ref_n), orig, samples, seed)
         out.update({name + _FIGURE_NAMES.get(k, f"band_{k}"): val for k, val in figures.items()})
     out["band_chamfer_ratio"] = out["band_chamfer"] / max(out["boolean_band_chamfer"], 1e-12)
     # Where the band meets the frozen surface (its outer fifth) the result must be M_o; a reference
@@ -164,9 +164,8 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
                                                    samples // 4, seed)["normal_mean"]
 
     exact = exact_reference(files, original)
-    band = band_faces(fused.vertices, fused.faces, seam, eps1)
     out.update({f"exact_{k}": val for k, val in
-                exact_figures(fused.vertices, fused.faces, band, exact, (ref_v, ref_f, ref_n), samples, seed).items()})
+                exact_figures(fused.vertices, fused.faces, bands[""], exact, (ref_v, ref_f, ref_n), samples, seed).items()})
 
     tree = cKDTree(seam)
     for name, (v, f) in (("", (fused.vertices, fused.faces)), ("boolean_", (boolean.vertices, boolean.faces)),
@@ -204,8 +203,7 @@ def exact_reference(files: CaseFiles, original: TexturedMesh):
 
 def _unit_gradient(field, points: np.ndarray, h: float) -> np.ndarray:
     """Central differences of ``field`` at ``points`` (N,3), normalised."""
-    g = np.stack([(field(points + h * e) - field(points - h * e)) / (2 * h) for e in np.eye(3)], axis=1)
-    return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+    return unit_rows(np.stack([(field(points + h * e) - field(points - h * e)) / (2 * h) for e in np.eye(3)], axis=1))
 
 
 def exact_figures(v, f, band, exact, reference, samples: int = 20_000, seed: int = 0) -> dict:

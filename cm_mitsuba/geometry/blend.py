@@ -31,7 +31,7 @@ from ..spec import Operation
 from .boolean import ORIGINAL, BooleanMergeError, BooleanResult, boolean_merge, new_defects, refine_mesh, validate_operand
 from ..render.cameras import View, rig
 from ..errors import InvalidResult, ctrl_c_stops
-from ..mesh.core import Surface, checked_arrays, isin, vertex_normals, within
+from ..mesh.core import Surface, checked_arrays, isin, unit_rows, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .metrics import COINCIDENT
@@ -222,7 +222,7 @@ def _signed_distance_gradient(distance: MeshDistance, p: np.ndarray) -> tuple[np
     length = np.linalg.norm(away, axis=1)
     on = length < 1e-12
     g = np.where(on[:, None], n, np.sign(s)[:, None] * away / np.maximum(length, 1e-300)[:, None])
-    return s, g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-300)
+    return s, unit_rows(g)
 
 
 def freedom(d_free: np.ndarray, d_frozen: np.ndarray, ramp: float) -> np.ndarray:

@@ -36,7 +36,7 @@ from ..spec import Operation
 from ..mesh.checks import (MeshDefectError, as_mesh_arrays, box_pairs, describe_where, directed_edges,
                            edge_keys, edge_report, mesh_defects, self_intersecting_face_pairs, triangles_intersect,
                            weld)
-from ..mesh.core import isin, position_ids, signed_volume, unique_rows, verbatim_faces, vertex_normals
+from ..mesh.core import isin, position_ids, signed_volume, unique_rows, unit_rows, verbatim_faces, vertex_normals
 
 __all__ = [
     "ORIGINAL", "REGION", "CUT", "CREATED",
@@ -405,7 +405,7 @@ def boolean_proxy(vertices: np.ndarray, faces: np.ndarray, near: np.ndarray, far
     k = copy[on_loop] - len(v)
     side = rng.normal(size=(len(on_loop), 3))
     side -= np.einsum("ij,ij->i", side, normal[on_loop])[:, None] * normal[on_loop]
-    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-300)
+    side = unit_rows(side)
     sunk[k] += 0.5 * depth * side
     a, b = loop[:, 0], loop[:, 1]
     wall = np.concatenate([np.stack([b, a, copy[a]], 1), np.stack([b, copy[a], copy[b]], 1)])

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..mesh.checks import mesh_validity
-from ..mesh.core import closest_points, sample_surface, unique_rows, within
+from ..mesh.core import closest_points, sample_surface, unique_rows, unit_rows, within
 
 __all__ = ["EdgeAngles", "dihedral_angles", "sample_surface", "chamfer_distance",
            "boundary_step", "identical_vertex_mask", "seam_metrics"]
@@ -27,7 +27,7 @@ def _arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
 def _face_normals(v: np.ndarray, f: np.ndarray, unit: bool = True) -> np.ndarray:
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     if unit:
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        n = unit_rows(n)
     return n
 
 
@@ -109,8 +109,7 @@ COINCIDENT_DEGREES = 5.0
 
 def angles_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Degrees between rows of two arrays of vectors (not necessarily unit)."""
-    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-300)
-    b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-300)
+    a, b = unit_rows(a), unit_rows(b)
     return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
 
 
@@ -197,10 +196,9 @@ def boundary_step(vertices: np.ndarray, faces: np.ndarray, band_vertex_mask: np.
         n = _vertex_normals(v, f[use], area_n[use])[vertex]
         none = np.linalg.norm(n, axis=1) == 0
         n[none] = _vertex_normals(v, f, area_n)[vertex[none]]
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return unit_rows(n)
 
-    n = one_sided(u, band[f].all(axis=1)) + one_sided(w, ~band[f].any(axis=1))
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    n = unit_rows(one_sided(u, band[f].all(axis=1)) + one_sided(w, ~band[f].any(axis=1)))
     return np.abs(np.einsum("ij,ij->i", v[u] - v[w], n))
 
 

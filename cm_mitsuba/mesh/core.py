@@ -166,7 +166,7 @@ class Surface:
         stay neighbours."""
         p = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
         d = np.ascontiguousarray(directions, np.float64).reshape(-1, 3)
-        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+        d = unit_rows(d)
         sq, _, closest = self.closest(p)
         limit = reach * np.sqrt(sq) + 1e-12
         best, out = np.full(len(p), np.inf), closest.copy()
@@ -217,7 +217,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     scale = max(float(np.abs(fn).max()) if len(fn) else 0.0, 1e-300)
     weak = length <= 1e-9 * scale
     if weak.any():
-        unit = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        unit = unit_rows(fn)
         summed = np.zeros_like(v)
         for k in range(3):
             np.add.at(summed, f[:, k], unit)
@@ -334,8 +334,12 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int,
     return SurfaceSamples(np.einsum("nk,nkd->nd", bary, p[face]), face, bary)
 
 
+def unit_rows(vectors: np.ndarray) -> np.ndarray:
+    """``vectors`` (..., 3) scaled to unit length along the last axis; zero vectors stay zero."""
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-300)
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Unit face normals (F,3); zero-area faces get (0, 0, 0)."""
     v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return unit_rows(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]))

@@ -32,7 +32,7 @@ from typing import Callable
 import numpy as np
 
 from .checks import manifold_vertices
-from .core import isin
+from .core import isin, unit_rows
 
 __all__ = ["RemeshResult", "remesh_band", "project_to_sdf", "unique_edges", "edge_lengths", "valences",
            ]
@@ -99,10 +99,6 @@ def _face_normals(points: np.ndarray) -> np.ndarray:
     # Written out: np.cross costs more in argument handling than in arithmetic at these sizes.
     return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
                      u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], 1)
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
 
 def _sorted_isin(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
@@ -212,7 +208,7 @@ class _Band:
         sharp = np.zeros(len(e.key), bool)
         if self.feature_cos is not None:
             inner = np.flatnonzero(e.count == 2)
-            n = _unit(_face_normals(self.P[self.F]))
+            n = unit_rows(_face_normals(self.P[self.F]))
             cos = np.einsum("ij,ij->i", n[e.he[inner, 0] // 3], n[e.he[inner, 1] // 3])
             sharp[inner] = cos < self.feature_cos
         pinned = np.zeros(len(self.P), bool)
@@ -334,7 +330,7 @@ class _Band:
         n_old = _face_normals(Q)
         Q[np.arange(len(own)), corner % 3] = mid[own]
         n_new = _face_normals(Q)
-        cos = np.einsum("ij,ij->i", _unit(n_old), _unit(n_new))
+        cos = np.einsum("ij,ij->i", unit_rows(n_old), unit_rows(n_new))
         sliver = np.linalg.norm(n_new, axis=1) < _MIN_AREA * self.target ** 2
         bad[own[(cos < _MIN_NORMAL_COS) | sliver]] = True
         return ~bad
@@ -379,9 +375,9 @@ class _Band:
         P = self.P
         normal = lambda *corners: _face_normals(P[np.stack(corners, 1)])  # noqa: E731
         dot = lambda x, y: np.einsum("ij,ij->i", x, y)                    # noqa: E731
-        ua = _unit(_unit(normal(a, b, c)) + _unit(normal(b, a, d)))
+        ua = unit_rows(unit_rows(normal(a, b, c)) + unit_rows(normal(b, a, d)))
         n2, n3 = normal(a, d, c), normal(c, d, b)
-        u2, u3 = _unit(n2), _unit(n3)
+        u2, u3 = unit_rows(n2), unit_rows(n3)
         big = _MIN_AREA * self.target ** 2
         return ((np.linalg.norm(n2, axis=1) > big) & (np.linalg.norm(n3, axis=1) > big)
                 & (np.minimum(dot(u2, u3), np.minimum(dot(u2, ua), dot(u3, ua))) > _MIN_NORMAL_COS))
@@ -396,7 +392,7 @@ class _Band:
         corners = F.ravel()
         area = np.bincount(corners, np.repeat(np.linalg.norm(fn, axis=1) / 6, 3), n)
         area += self._grow(self.outer_area)
-        normal = _unit(np.stack([np.bincount(corners, np.repeat(fn[:, j], 3), n) for j in range(3)], 1))
+        normal = unit_rows(np.stack([np.bincount(corners, np.repeat(fn[:, j], 3), n) for j in range(3)], 1))
         a, b = e.lo, e.hi
         wsum = np.bincount(a, area[b], n) + np.bincount(b, area[a], n)
         centroid = np.stack([np.bincount(a, area[b] * P[b, j], n) + np.bincount(b, area[a] * P[a, j], n)

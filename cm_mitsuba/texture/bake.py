@@ -10,6 +10,9 @@ is :mod:`cm_mitsuba.texture.export`'s.
 """
 from __future__ import annotations
 
+import io
+import subprocess
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,10 +80,6 @@ def _xatlas_run(v: np.ndarray, f: np.ndarray, resolution: int, padding: int) -> 
     """``size`` (width, height, atlas count, chart count) and, with an atlas, its first one's
     ``vmapping`` / ``indices`` / ``uvs``, from one xatlas run in a child process (see above).
     Its time limit is generous (xatlas charts ~3k faces a second on one of these cores)."""
-    import io
-    import subprocess
-    import sys
-
     buffer = io.BytesIO()
     np.savez(buffer, v=np.ascontiguousarray(v, np.float32), f=np.ascontiguousarray(f, np.uint32),
              resolution=np.int64(resolution), padding=np.int64(padding))

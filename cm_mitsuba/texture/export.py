@@ -32,7 +32,7 @@ import numpy as np
 from ..errors import Failure
 from ..io.glb import constant_channel_problems, glb_problems
 from ..io.files import atomic_path, write_image
-from ..mesh.core import unique_rows, vertex_normals
+from ..mesh.core import unique_rows, unit_rows, vertex_normals
 from ..mesh.objects import TexturedMesh
 from .bake import bake_new_region
 from .regions import (GREY, TextureDataError, TextureRegions, _checked_mesh, _mesh_arrays, closest_surface_points,
@@ -184,10 +184,6 @@ def _pil8(image: np.ndarray):
     return Image.fromarray(np.round(np.clip(np.asarray(image, np.float64), 0.0, 1.0) * 255).astype(np.uint8))
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
-
-
 def shading_normals(vertices: np.ndarray, faces: np.ndarray, regions: TextureRegions, original: TexturedMesh,
                     within: float) -> np.ndarray:
     """(V,3) unit normals the GLB stores for the fused mesh: M_o's where the surface is M_o's.
@@ -209,14 +205,14 @@ def shading_normals(vertices: np.ndarray, faces: np.ndarray, regions: TextureReg
     if len(regions.new_faces):
         ids = np.unique(f[regions.new_faces])
         face, bary, squared = closest_surface_points(v[ids], ov, of)
-        at = lambda normals: _unit(np.einsum("nk,nkc->nc", bary, normals[of[face]]))  # noqa: E731
+        at = lambda normals: unit_rows(np.einsum("nk,nkc->nc", bary, normals[of[face]]))  # noqa: E731
         own, full, none = out[ids], *KEPT_NORMAL_DEGREES
         # whether the surface follows M_o's shape there: against M_o's geometric normal, not its
         # shading one (authored normals may be turned from the faces by design)
         turned = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", own, at(shape)), -1.0, 1.0)))
         near = np.clip(2.0 - np.sqrt(squared) / max(within, 1e-300), 0.0, 1.0)
         w = (near * np.clip((none - turned) / (none - full), 0.0, 1.0))[:, None]
-        out[ids] = _unit((1.0 - w) * own + w * at(theirs))
+        out[ids] = unit_rows((1.0 - w) * own + w * at(theirs))
     if len(regions.preserved_faces):
         source = of[regions.original_faces[:, None], regions.corner_map]
         out[f[regions.preserved_faces].ravel()] = theirs[source.ravel()]
