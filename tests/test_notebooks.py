@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from meshes import SHARED_MESHES
+from outputs import check_edit_outputs
 
 nbformat = pytest.importorskip("nbformat", reason="notebook tests need nbformat (pip install -e .[test])")
 nbclient = pytest.importorskip("nbclient", reason="notebook tests need nbclient (pip install -e .[test])")
@@ -21,6 +22,9 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 NAMES = ["01_insert", "02_delete", "03_texture_harmonization", "04_drag", "05_scene_editing"]
 #: notebooks whose scene uses the real meshes beside the project (skipped without them)
 SHARED = {"05_scene_editing": SHARED_MESHES}
+#: notebooks that run an edit of scenes/ with run_edit (into CM_NOTEBOOK_OUT/<name>): their outputs are
+#: checked as tests/render/test_scene.py checks the other scenes' (those two edits run only here)
+RUNS_EDIT = ("01_insert", "04_drag", "05_scene_editing")
 
 
 def _repo_files() -> dict[str, int]:
@@ -92,4 +96,6 @@ def test_notebook_executes_and_shows_images(name, tmp_path, monkeypatch):
     written = [p for p in tmp_path.rglob("*") if p.is_file()]
     assert written, f"{name} wrote nothing into CM_NOTEBOOK_OUT"
     assert _repo_files() == before, f"{name} wrote into scenes/ or notebooks/"
+    if name in RUNS_EDIT:
+        check_edit_outputs(tmp_path / name)
     print(f"{name}: {seconds:.1f} s, {sum(n for _, n in shown)} images, {len(written)} files")

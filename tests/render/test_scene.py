@@ -17,6 +17,7 @@ from cm_mitsuba.pipeline.run import run_edit
 from cm_mitsuba.render.scene import load_scene, object_mask, scene_object, shape_elements
 from cm_mitsuba.spec import SpecError, load_spec, spec_from_dict
 from meshes import SHARED_MESHES
+from outputs import check_edit_outputs
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 ASSETS = SCENES / "assets"
@@ -182,23 +183,19 @@ def test_example_scenes_load_and_name_their_objects():
 
 
 @pytest.mark.parametrize("name", ["insert", "delete", "replace", "drag"])
-def test_scene_runs_end_to_end(name, tmp_path):
-    """The scenes/ folder's four edits, each a scene XML with its edit.json, through every stage."""
-    import trimesh
+def test_operation_scenes_load_by_themselves(name):
+    scene = mi.load_file(str(SCENES / name / "scene.xml"), spp=1, res=16)
+    assert np.isfinite(np.array(mi.render(scene))).all()
 
-    mi.load_file(str(SCENES / name / "scene.xml"), spp=1, res=16)  # the scene itself stays loadable
+
+#: scenes/insert and scenes/drag run end to end in notebooks 01 and 04 (tests/test_notebooks.py checks
+#: their outputs the same way); the scene XML's own path is the same for every operation
+@pytest.mark.parametrize("name", ["delete", "replace"])
+def test_scene_runs_end_to_end(name, tmp_path):
+    """The scenes/ folder's edits, each a scene XML with its edit.json, through every stage."""
     before = {p: p.read_bytes() for p in ASSETS.iterdir()}
-    result = run_edit(load_spec(SCENES / name / "edit.json"), tmp_path, fast=True, progress=False)
-    stages = result.report["stages"]
-    assert list(stages) == ["render", "edit", "lift", "align", "extract", "geometry", "texture", "pictures"]
-    assert stages["geometry"]["watertight"] and stages["geometry"]["self_intersecting_pairs"] == 0
-    assert stages["geometry"]["dihedral_seam_max"] < stages["geometry"]["boolean_dihedral_seam_max"]
-    glb = trimesh.load(tmp_path / "fused.glb", force="scene")
-    assert {"preserved", "new"} <= set(glb.geometry)
-    edited, reference = read_image(tmp_path / "edited.png"), read_image(tmp_path / "reference.png")
-    assert edited.shape == reference.shape and np.abs(edited - reference).mean() > 1e-3
-    for png in ("after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png"):
-        assert read_image(tmp_path / png).std() > 0.01
+    run_edit(load_spec(SCENES / name / "edit.json"), tmp_path, fast=True, progress=False)
+    check_edit_outputs(tmp_path)
     assert {p: p.read_bytes() for p in ASSETS.iterdir()} == before  # inputs untouched
 
 
