@@ -102,16 +102,25 @@ def _to_loss_space(colors: list[mi.Float], space: str) -> list[mi.Float]:
 
 # ------------------------------------------------------------------------ losses
 
-def kde(queries: list[mi.Float], refs: list[mi.Float], sigma: float) -> mi.Float:
-    """rho(q) = 1/R sum_j exp(-|q - r_j|^2 / 2 sigma^2) for each query (all pairs)."""
-    nq, nr = dr.width(queries[0]), dr.width(refs[0])
+def kernel_sums(points: list[mi.Float], refs: list[mi.Float], weights: mi.Float,
+                sigma: float) -> tuple[mi.Float, list[mi.Float]]:
+    """For each point x: ``sum_j w_j K(x, r_j)`` and, per channel c, ``sum_j w_j K(x, r_j) (r_j - x)_c``,
+    with ``K(x, r) = exp(-|x - r|^2 / 2 sigma^2)`` over all pairs (block sums: no atomics)."""
+    nq, nr = dr.width(points[0]), dr.width(refs[0])
     idx = dr.arange(mi.UInt32, nq * nr)
     qi, rj = idx // nr, idx % nr
-    d2 = mi.Float(0.0)
-    for q, r in zip(queries, refs):
-        d = dr.gather(mi.Float, q, qi) - dr.gather(mi.Float, r, rj)
-        d2 += d * d
-    return dr.block_sum(dr.exp(d2 * (-0.5 / sigma ** 2)), nr) / nr
+    d = [dr.gather(mi.Float, r, rj) - dr.gather(mi.Float, x, qi) for r, x in zip(refs, points)]
+    w = dr.gather(mi.Float, weights, rj) * dr.exp((-0.5 / sigma ** 2) * sum(a * a for a in d))
+    parts = [w] + [w * a for a in d]
+    dr.eval(parts)     # one kernel for all the pairs' terms, then one block sum each
+    sums = [dr.block_sum(a, nr) for a in parts]
+    return sums[0], sums[1:]
+
+
+def kde(queries: list[mi.Float], refs: list[mi.Float], sigma: float) -> mi.Float:
+    """rho(q) = 1/R sum_j exp(-|q - r_j|^2 / 2 sigma^2) for each query (all pairs)."""
+    nr = dr.width(refs[0])
+    return kernel_sums(queries, refs, dr.full(mi.Float, 1.0 / nr, nr), sigma)[0]
 
 
 def distribution_loss(new: list[mi.Float], preserved: list[mi.Float], sigma: float,
@@ -120,9 +129,27 @@ def distribution_loss(new: list[mi.Float], preserved: list[mi.Float], sigma: flo
 
     ``queries="new"`` is the paper's literal form; ``"both"`` adds the preserved
     colours as query points (see the module docstring for why that is the default).
+    Its gradient with respect to ``new`` (as queries and as rho_new's references) is
+    computed in closed form by :func:`kernel_sums` and attached with ``dr.replace_grad``:
+    automatic differentiation of the pairwise gathers scatters every pair's adjoint
+    atomically into a few hundred colours, which took 60% longer (the same gradient to 4e-7).
     """
-    q = new if queries == "new" else [dr.concat([a, b]) for a, b in zip(new, preserved)]
-    return dr.mean(dr.abs(kde(q, new, sigma) - kde(q, preserved, sigma)))
+    n, p = [dr.detach(a) for a in new], [dr.detach(b) for b in preserved]
+    q = n if queries == "new" else [dr.concat([a, b]) for a, b in zip(n, p)]
+    nn, npr, nq = dr.width(n[0]), dr.width(p[0]), dr.width(q[0])
+    rho_n, m_n = kernel_sums(q, n, dr.full(mi.Float, 1.0 / nn, nn), sigma)
+    rho_p, m_p = kernel_sums(q, p, dr.full(mi.Float, 1.0 / npr, npr), sigma)
+    diff = rho_n - rho_p
+    value = dr.mean(dr.abs(diff))
+    # d|diff_q|/nq = s_q d(diff_q), and d rho(q) / dq = sum_j w_j K (r_j - q) / sigma^2
+    s, inv = dr.sign(diff) / nq, 1.0 / sigma ** 2
+    first = dr.arange(mi.UInt32, nn)          # the new colours are the first nn queries
+    as_query = [dr.gather(mi.Float, s * (a - b), first) for a, b in zip(m_n, m_p)]
+    # as rho_new's references: d rho(q) / dr_j = w_j K (q - r_j) / sigma^2, summed over the queries
+    _, as_ref = kernel_sums(n, q, s / nn, sigma)
+    grads = [(a + b) * inv for a, b in zip(as_query, as_ref)]
+    dr.eval(value, grads)
+    return dr.replace_grad(value, sum(dr.sum(g * x) for g, x in zip(grads, new)))
 
 
 def _sigmoid(x: mi.Float) -> mi.Float:

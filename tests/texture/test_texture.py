@@ -16,8 +16,8 @@ import drjit as dr
 import mitsuba as mi
 
 from cm_mitsuba.config import SpecError, TextureConfig
-from cm_mitsuba.texture.harmonize import (TextureInputError, boundary_weights, harmonize_texture,
-                                srgb_to_lab)
+from cm_mitsuba.texture.harmonize import (TextureInputError, boundary_weights, distribution_loss,
+                                         harmonize_texture, srgb_to_lab)
 from cm_mitsuba.texture.metrics import (detail_kept, distribution_distance, preserved_unchanged,
                                         striped_fusion_case, texture_report)
 
@@ -57,6 +57,37 @@ def test_lab_gradients_finite_at_black():
         dr.enable_grad(v)
     dr.backward(dr.sum(sum(srgb_to_lab(*c))))
     assert all(np.all(np.isfinite(np.asarray(dr.grad(v)))) for v in c)
+
+
+@pytest.mark.parametrize("queries", ["both", "new"])
+def test_distribution_loss_gradient_is_the_automatic_one(queries):
+    """The closed-form gradient L_distribution attaches equals Dr.Jit's automatic differentiation
+    of the loss written out pair by pair (5 channels, 300 new and 200 preserved colours)."""
+    rng = np.random.default_rng(4)
+    new_np, pr_np = rng.random((5, 300)) * 0.6, rng.random((5, 200)) * 0.6 + 0.2
+    sigma = 0.1
+
+    def by_pairs(new, preserved):
+        def rho(q, refs):
+            nq, nr = dr.width(q[0]), dr.width(refs[0])
+            i = dr.arange(mi.UInt32, nq * nr)
+            d2 = sum(dr.square(dr.gather(mi.Float, a, i // nr) - dr.gather(mi.Float, b, i % nr)) for a, b in zip(q, refs))
+            return dr.block_sum(dr.exp(d2 * (-0.5 / sigma ** 2)), nr) / nr
+        q = new if queries == "new" else [dr.concat([a, b]) for a, b in zip(new, preserved)]
+        return dr.mean(dr.abs(rho(q, new) - rho(q, preserved)))
+
+    results = []
+    for loss in (distribution_loss, by_pairs):
+        new = [mi.Float(row.astype(np.float32)) for row in new_np]
+        preserved = [mi.Float(row.astype(np.float32)) for row in pr_np]
+        for v in new:
+            dr.enable_grad(v)
+        value = loss(new, preserved, sigma, queries) if loss is distribution_loss else loss(new, preserved)
+        dr.backward(value)
+        results.append((float(value[0]), np.array([dr.grad(v).numpy() for v in new])))
+    (value, grad), (value_ad, grad_ad) = results
+    assert value == pytest.approx(value_ad, rel=1e-5) and value > 0
+    assert np.abs(grad).max() > 0 and np.abs(grad - grad_ad).max() < 1e-5 * np.abs(grad_ad).max()
 
 
 def test_boundary_weight_falls_from_one_to_zero():
