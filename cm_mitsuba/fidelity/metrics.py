@@ -31,6 +31,10 @@ Geometry (all lengths relative to M_o's bounding-box diagonal):
   (:func:`exact_figures`). The re-meshing rounds the part's edges and M_e's smooth normals are
   not M_o's facets, so even a perfect result does not score 0: the band figures' floor for
   results that follow the edit's true shape. NaN without a procedural lifter or for a drag.
+  ``exact_chamfer`` / ``exact_chamfer_ratio``: that shape's band Chamfer to M_e, and divided
+  by the Boolean's: what marching cubes and the alignment leave between the true shape and
+  M_e (a ratio of 0.06-0.09 on the suite's real meshes, 0.22 on the built-in cube and Spot,
+  whose results follow M_e's rounding closer than the true shape does).
 * ``dihedral_seam_max``: largest dihedral angle of the result within 2% of V_in, next to
   ``reference_dihedral_seam_max``, M_e's own there, and the Boolean's.
 * ``coincident_deviation_mean``: where M_e coincides with M_o inside the band (within 0.2% of
@@ -163,9 +167,11 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
     out["reference_ring_deviation"] = band_figures(v_o, f_o, ring, (ref_v, ref_f, ref_n), orig,
                                                    samples // 4, seed)["normal_mean"]
 
-    exact = exact_reference(files, original)
-    out.update({f"exact_{k}": val for k, val in
-                exact_figures(fused.vertices, fused.faces, bands[""], exact, (ref_v, ref_f, ref_n), samples, seed).items()})
+    exact = exact_figures(fused.vertices, fused.faces, bands[""], exact_reference(files, original),
+                          (ref_v, ref_f, ref_n), samples, seed)
+    out.update(exact_normal_p95=exact["normal_p95"], exact_normal_mean=exact["normal_mean"],
+               exact_chamfer=exact["distance_mean"] / diag)
+    out["exact_chamfer_ratio"] = out["exact_chamfer"] / max(out["boolean_band_chamfer"], 1e-12)
 
     tree = cKDTree(seam)
     for name, (v, f) in (("", (fused.vertices, fused.faces)), ("boolean_", (boolean.vertices, boolean.faces)),
@@ -213,20 +219,23 @@ def exact_figures(v, f, band, exact, reference, samples: int = 20_000, seed: int
     The band's area-uniform samples (the same as :func:`band_figures` takes) are moved onto
     ``exact``'s zero set by Newton steps; there ``exact``'s own normal (central differences at
     1e-5 of the diagonal) is compared with the reference's interpolated vertex normal at the
-    closest point. NaN figures when ``exact`` is ``None`` or the band empty.
+    closest point; ``distance_mean`` is the mean distance from there to the reference's surface
+    (the band Chamfer of a perfect result, in mesh units). NaN figures when ``exact`` is ``None``
+    or the band empty.
     """
     from ..mesh.remesh import project_to_sdf
 
     nan = float("nan")
     if exact is None or not band.any():
-        return {"normal_p95": nan, "normal_mean": nan}
+        return {"normal_p95": nan, "normal_mean": nan, "distance_mean": nan}
     ref_v, ref_f, ref_n = reference
     h = 1e-5 * float(np.linalg.norm(v.max(0) - v.min(0)))
     points = sample_surface(v, f[band], samples, seed).points
     on = project_to_sdf(points, exact, lambda p: _unit_gradient(exact, p, h), steps=5)
     c = closest_points(on, ref_v, ref_f)
     dev = angles_between(_unit_gradient(exact, on, h), np.einsum("nk,nkd->nd", c.bary, ref_n[ref_f[c.face]]))
-    return {"normal_p95": float(np.percentile(dev, 95)), "normal_mean": float(dev.mean())}
+    return {"normal_p95": float(np.percentile(dev, 95)), "normal_mean": float(dev.mean()),
+            "distance_mean": float(c.distance.mean())}
 
 
 # ----------------------------------------------------------------------------------------

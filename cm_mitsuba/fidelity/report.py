@@ -29,6 +29,7 @@ HEADLINE = (
     ("geometry.exact_normal_p95", "the same for the exact shape (the floor), p95", "info"),
     ("geometry.exact_normal_mean", "the same for the exact shape (the floor), mean", "info"),
     ("geometry.band_chamfer_ratio", "band Chamfer / Boolean's", "high"),
+    ("geometry.exact_chamfer_ratio", "the same for the exact shape (the floor)", "info"),
     ("geometry.dihedral_seam_max", "seam dihedral max (deg)", "high"),
     ("geometry.reference_dihedral_seam_max", "M_e's seam dihedral max (deg)", "info"),
     ("geometry.boolean_dihedral_seam_max", "Boolean seam dihedral max (deg)", "info"),
@@ -244,5 +245,12 @@ td:first-child{{text-align:left}}</style></head><body>
 
 
 def load_records(out) -> list[dict]:
-    """Every ``case.json`` under a batch folder."""
-    return [json.loads(p.read_text()) for p in sorted(Path(out).glob("*/case.json"))]
+    """Every ``case.json`` under a batch folder, its ``folder`` the one it was found in: a batch
+    folder that was copied or moved is read (and re-measured, and its pictures shown) where it
+    is now, never where it was written."""
+    records = []
+    for path in sorted(Path(out).glob("*/case.json")):
+        record = json.loads(path.read_text())
+        record["folder"] = str(path.parent.resolve())
+        records.append(record)
+    return records

@@ -73,6 +73,7 @@ def test_quick_suite_writes_its_report(quick):
         g = record["metrics"]["geometry"]
         assert g["verbatim_far"] == 1.0 and g["far_faces"] > 0
         assert 0 < g["exact_normal_mean"] <= g["exact_normal_p95"] < 45      # the procedural edit's floor
+        assert 0 < g["exact_chamfer_ratio"] < 1
         assert g["boolean_band_normal_p95"] > g["band_normal_p95"] or record["status"] == "rejected"
 
 
@@ -116,6 +117,17 @@ def test_geometry_metrics_read_the_files(quick, tmp_path):
     assert plain["dihedral_seam_max"] == pytest.approx(before["boolean_dihedral_seam_max"])
     assert plain["dihedral_seam_max"] > before["dihedral_seam_max"] + 20
     assert plain["band_normal_p95"] > 2 * before["band_normal_p95"]
+
+
+def test_a_copied_batch_folder_is_read_where_it_is(quick, tmp_path):
+    """Records of a copied suite point at the copy: re-measuring it must not write into the original."""
+    from cm_mitsuba.fidelity.report import load_records
+
+    copy = tmp_path / "copy"
+    shutil.copytree(quick[0] / "cases", copy)
+    records = load_records(copy)
+    assert records and all(Path(r["folder"]).parent == copy.resolve() for r in records)
+    assert {Path(r["folder"]).name for r in records} == set(TESTED)
 
 
 def test_texture_metrics_read_the_glb(quick, tmp_path):
@@ -176,14 +188,14 @@ def test_exact_figures_score_the_true_shape_against_the_reference():
     v, f = trimesh.creation.icosphere(subdivisions=3).vertices, trimesh.creation.icosphere(subdivisions=3).faces
     sphere = FM.exact_figures(np.asarray(v), np.asarray(f), np.ones(len(f), bool),
                               lambda x: np.linalg.norm(x, axis=1) - 1.0, sphere_ref, samples=4000)
-    assert sphere["normal_p95"] < 0.5
+    assert sphere["normal_p95"] < 0.5 and sphere["distance_mean"] < 1e-3
 
     box = trimesh.creation.box(extents=(2, 2, 2)).subdivide().subdivide().subdivide()
     v, f, band = np.asarray(box.vertices), np.asarray(box.faces), np.ones(len(box.faces), bool)
     coarse, fine = (FM.exact_figures(v, f, band, box_distance, remeshed(box_distance, n), samples=4000)
                     for n in (12, 48))
     assert coarse["normal_p95"] > 5.0 and coarse["normal_p95"] > fine["normal_p95"]
-    assert coarse["normal_mean"] > fine["normal_mean"]
+    assert coarse["normal_mean"] > fine["normal_mean"] and coarse["distance_mean"] > fine["distance_mean"] > 0
     assert np.isnan(FM.exact_figures(v, f, band, None, sphere_ref)["normal_p95"])
 
 
