@@ -110,7 +110,7 @@ class GeometryConfig:
                        it to take in its whole cut)
     eps1               radius of M_t^opt, the band (None: region.py's 0.05)
     target_edge        the band's edge length (None: band_edge_length())
-    falloff            share of eps1 over which the SDF's freedom fades to 0 (0.4)
+    falloff            share of eps1 over which the SDF's freedom fades to 0 (0.3)
     warm_start         start from M_e's field faded into M_t's (True)
     exact_rebind       a warm start whose band broke is bound to the exact blend too (True)
     remesh_iterations  remeshing passes of the band per binding (4)
@@ -133,7 +133,7 @@ class GeometryConfig:
     eps0: float | None = None
     eps1: float | None = None
     target_edge: float | None = None
-    falloff: float = 0.4
+    falloff: float = 0.3
     warm_start: bool = True
     exact_rebind: bool = True
     remesh_iterations: int = 4

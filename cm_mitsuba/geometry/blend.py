@@ -34,7 +34,6 @@ from ..errors import InvalidResult, ctrl_c_stops
 from ..mesh.core import Surface, checked_arrays, isin, unit_rows, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
-from .metrics import COINCIDENT
 from ..render.passes import render_mesh_passes
 from ..mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
 from ..fields.sdfgrid import MeshDistance, SDFGrid
@@ -308,10 +307,19 @@ def optimisation_vertices(boolean: BooleanResult, regions: IntersectionRegions) 
 #: a frozen face beside a re-made one that follows M_e makes a step of up to that over one edge
 #: (a fifth: a kink of ~11 deg; a tenth broke the bands of finer suite meshes, finding 32).
 EDGE_STEP = 0.2
+#: ... and M_e farther than this share of the diagonal from M_o re-makes them too. The fidelity
+#: suite's "coincident" zone (0.2%, ``metrics.COINCIDENT``) takes in a smooth union's tail, M_e
+#: 0.05-0.2% off M_o: frozen there, the band's freedom ramp started inside the fillet, and the
+#: band went only part of the way to M_e (finding 39).
+FREEZE_GAP = 0.0005
+#: :func:`settle` hands a free vertex to M_o's surface where M_e is within half of this (x the
+#: diagonal) of it, and fades over to the level set by twice this: at the coincident zone's 0.2%
+#: it pulled the same tail back onto M_o (finding 39).
+SETTLE_GAP = 0.001
 
 
 def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.ndarray], among: np.ndarray,
-                        near_seam: float, tolerance: float = COINCIDENT, rings: int = 1) -> np.ndarray:
+                        near_seam: float, tolerance: float = FREEZE_GAP, rings: int = 1) -> np.ndarray:
     """Vertices of ``among`` that the band can leave as they are: M_o's own vertices (all their
     faces M_o's) farther than ``near_seam`` from V_in, on which the reference lies (within
     ``tolerance`` x the diagonal and :data:`EDGE_STEP` x the mean length of their edges), and so
@@ -409,7 +417,7 @@ def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: 
 
 def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: Surface, reference: Surface,
            seam: tuple[np.ndarray, float, float],
-           tolerance: float = COINCIDENT, smoothing: int = 8) -> np.ndarray:
+           tolerance: float = SETTLE_GAP, smoothing: int = 8) -> np.ndarray:
     """Free vertices moved onto the Boolean's surface where the reference coincides with it.
 
     For each free vertex, the reference's closest point is measured against the Boolean's

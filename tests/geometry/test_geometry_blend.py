@@ -314,13 +314,40 @@ def test_poisson_targets_take_the_reference_shape_inside_the_mask():
     assert to_target < 0.06 * to_boolean             # measured 0.029
 
 
-@pytest.mark.parametrize("subdivisions, frozen", [(6, False), (3, True)])
-def test_coincident_faces_stay_frozen_only_within_a_share_of_their_edge(subdivisions, frozen):
-    """M_o's faces are left as they are where M_e lies on them: within 0.2% of the diagonal and a
-    fifth of the local edge. A reference 0.15% off is within the first, so on a coarse sphere
-    (edges 4% of the diagonal) its faces stay; on a fine one (edges 0.5%) freezing them would leave
-    a step of 0.15% over one edge beside the re-made band, a 15 deg crease (finding 32), so they
-    are re-made. An exact copy keeps them on both."""
+@pytest.mark.parametrize("offset, kept", [(0.0003, 0.0), (0.0015, 0.6), (0.003, 1.0)])
+def test_settling_hands_to_the_boolean_only_what_lies_on_it(offset, kept):
+    """Band vertices on a reference 0.03% of the diagonal off M_t go onto M_t (the grid only
+    approximates M_o); on one 0.3% off they stay. 0.15% off, a smooth union's tail, they keep
+    more than half of the offset: settled from 0.2% on, the band went only part of the way to
+    M_e there (finding 39)."""
+    import trimesh
+    from cm_mitsuba.mesh.core import Surface
+
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces, np.int64)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    lifted = v * (1 + offset * diag)                       # the free vertices, on M_e's level set
+    free = np.ones(len(v), bool)
+    far_seam = (np.array([[0.0, 0.0, -10.0]]), 0.01, 0.02)
+    out = geometry_blend.settle(lifted, f, free, Surface(v, f), Surface(lifted, f), far_seam)
+    share = (np.linalg.norm(out, axis=1) - 1) / (offset * diag)   # 0: on M_t, 1: on M_e
+    if kept in (0.0, 1.0):
+        assert np.median(share) == pytest.approx(kept, abs=0.02)
+    else:
+        assert np.median(share) > kept
+
+
+@pytest.mark.parametrize("subdivisions, offset, tolerance, frozen", [
+    (3, 0.0004, None, True), (6, 0.0004, None, True), (3, 0.001, None, False),
+    (3, 0.0015, 0.002, True), (6, 0.0015, 0.002, False)])
+def test_coincident_faces_stay_frozen_only_within_a_share_of_their_edge(subdivisions, offset, tolerance, frozen):
+    """M_o's faces are left as they are where M_e lies on them: within FREEZE_GAP (0.05%) of the
+    diagonal and a fifth of the local edge. A reference 0.04% off keeps them on a coarse sphere
+    (edges 4% of the diagonal) and a fine one (0.5%); 0.1% off (a smooth union's tail) re-makes
+    them (finding 39). With the bound at 0.2%, a reference 0.15% off is within it, so on the
+    coarse sphere its faces stay; on the fine one freezing them would leave a step of 0.15% over
+    one edge beside the re-made band, a 15 deg crease (finding 32), so they are re-made. An exact
+    copy keeps them on both."""
     import trimesh
     from cm_mitsuba.geometry.boolean import BooleanResult, ORIGINAL
     from cm_mitsuba.spec import Operation
@@ -331,9 +358,9 @@ def test_coincident_faces_stay_frozen_only_within_a_share_of_their_edge(subdivis
                             np.arange(len(v)), np.flatnonzero(v[:, 2] > 0.99), Operation.INSERT)
     among = v[:, 2] > 0.5
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
-    offset = (v * (1 + 0.0015 * diag), f)
-    kept = geometry_blend.coincident_original(boolean, offset, among, near_seam=0.05)
-    same = geometry_blend.coincident_original(boolean, (v, f), among, near_seam=0.05)
+    bound = {} if tolerance is None else {"tolerance": tolerance}
+    kept = geometry_blend.coincident_original(boolean, (v * (1 + offset * diag), f), among, near_seam=0.05, **bound)
+    same = geometry_blend.coincident_original(boolean, (v, f), among, near_seam=0.05, **bound)
     beyond = among & (v[:, 2] < 0.9)
     assert same[beyond].all() and not same[~among].any()
     assert kept[beyond].all() == frozen and kept[beyond].any() == frozen
