@@ -117,12 +117,6 @@ def kernel_sums(points: list[mi.Float], refs: list[mi.Float], weights: mi.Float,
     return sums[0], sums[1:]
 
 
-def kde(queries: list[mi.Float], refs: list[mi.Float], sigma: float) -> mi.Float:
-    """rho(q) = 1/R sum_j exp(-|q - r_j|^2 / 2 sigma^2) for each query (all pairs)."""
-    nr = dr.width(refs[0])
-    return kernel_sums(queries, refs, dr.full(mi.Float, 1.0 / nr, nr), sigma)[0]
-
-
 def distribution_loss(new: list[mi.Float], preserved: list[mi.Float], sigma: float,
                       queries: str = "both") -> mi.Float:
     """mean_q |rho_new(q) - rho_pr(q)| over the new colours (paper), or new and preserved ones.
