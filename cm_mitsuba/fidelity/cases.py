@@ -1,7 +1,7 @@
 """The suite's cases: edit specs on real meshes at seeded surface points of several kinds.
 
 Every closed mesh of ``../shared/meshes`` (Spot, Bob, fish, torus, penguin) and the built-in
-textured cube and capsule get six cases, so the suite holds 42. A mesh's six surface
+textured cube and capsule get six cases and a fine-reference twin, so the suite holds 49. A mesh's six surface
 points are drawn by seed from five kinds of spot, each found from the geometry:
 
 ==============  ==========================================================================
@@ -18,6 +18,12 @@ with two, a second in place of the seam spot), one case a 1%
 mismatched reference, and every other case (half) has no camera, so the default framing is
 exercised. A spot where a part cannot be placed (its tip would stay inside, its base cannot
 sink) is replaced by the next candidate of its kind.
+
+The twin (``<mesh>-2-fine``) is the mesh's third case with M_e re-meshed at :data:`FINE_CELLS`
+marching-cubes cells instead of the procedural lifter's 96: at 96 cells M_e's own facets are
+12-16 deg (p95) off its smooth normals in the band, so the band bars (p95 <= 8, mean <= 3 deg)
+cannot be met against it by any surface; at 192 they are 6-7 deg, and the twins are the cases
+where the reference itself is smooth in the band (``reference_smooth`` in the metrics).
 """
 from __future__ import annotations
 
@@ -45,6 +51,8 @@ SIZES = (0.12, 0.2)
 SCHEDULE = (("convex", "insert", 0.0), ("concave", "insert", 0.0), ("thin", "insert", 0.0),
             ("seam", "insert", 0.0), ("protrusion", "delete", 0.0), ("convex", "insert", 0.01))
 QUICK = ("cube-0", "spot-4", "torus-1")
+#: Marching-cubes cells of the fine-reference twins' M_e, and which case of a mesh gets one
+FINE_CELLS, FINE_TWIN_OF = 192, 2
 
 
 @dataclass
@@ -64,7 +72,8 @@ class Case:
 
     def __repr__(self) -> str:
         return (f"Case({self.name}: {self.operation} {self.kind or ''} at a {self.spot} spot, "
-                f"camera={'given' if self.camera else 'default'}{', mismatched' if self.mismatch else ''})")
+                f"camera={'given' if self.camera else 'default'}{', mismatched' if self.mismatch else ''}"
+                f"{', M_e at %d cells' % self.tags['reference_cells'] if 'reference_cells' in self.tags else ''})")
 
 
 def suite_meshes(shared: str | os.PathLike | None) -> list[tuple[str, str]]:
@@ -200,7 +209,16 @@ def mesh_cases(name: str, mesh_path: str, index: int, seed: int = 0, image_size:
                 else {"width": image_size, "height": image_size}}
         cases.append(Case(f"{name}-{k}", spec, name, spot, operation, kind, size, mismatch, with_camera,
                           {"textured": textured}))
-    return cases
+    return cases + [fine_twin(cases[FINE_TWIN_OF])]
+
+
+def fine_twin(case: Case, cells: int = FINE_CELLS) -> Case:
+    """The same edit with M_e re-meshed at ``cells`` marching-cubes cells (the procedural lifter's
+    ``resolution``): a reference smooth enough in the band to judge the band bars against."""
+    spec = dict(case.spec, lifter={"name": "procedural", "options": {"resolution": cells}},
+                prompt=case.spec["prompt"].replace(f"case {case.name})", f"case {case.name}-fine, M_e at {cells} cells)"))
+    return Case(f"{case.name}-fine", spec, case.mesh, case.spot, case.operation, case.kind, case.size, case.mismatch,
+                case.camera, {**case.tags, "reference_cells": cells, "twin_of": case.name})
 
 
 def suite_cases(shared: str | os.PathLike | None, seed: int = 0, quick: bool = False,

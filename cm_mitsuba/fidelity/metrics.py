@@ -35,6 +35,12 @@ Geometry (all lengths relative to M_o's bounding-box diagonal):
   by the Boolean's: what marching cubes and the alignment leave between the true shape and
   M_e (a ratio of 0.06-0.09 on the suite's real meshes, 0.22 on the built-in cube and Spot,
   whose results follow M_e's rounding closer than the true shape does).
+* ``reference_normal_p95`` / ``_mean`` (degrees): M_e's own faces within eps1 of V_in scored as
+  the result is, against M_e's interpolated normals: how far the reference's facets are from
+  its own smooth surface. The band bars (:data:`SMOOTH_BAND`: p95 <= 8, mean <= 3) apply where
+  the reference itself is smooth in the band, i.e. meets them (``reference_smooth``): at the
+  procedural lifter's default 96 marching-cubes cells M_e scores p95 12-16 deg on the suite's
+  cases, at 192 cells about half of that.
 * ``dihedral_seam_max``: largest dihedral angle of the result within 2% of V_in, next to
   ``reference_dihedral_seam_max``, M_e's own there, and the Boolean's.
 * ``coincident_deviation_mean``: where M_e coincides with M_o inside the band (within 0.2% of
@@ -101,6 +107,8 @@ from ..texture.seam import closeup_views, render_closeups, seam_figures
 
 SEAM_RADIUS = 0.02       # x diagonal: "at the seam", for dihedral angles
 ON_ORIGINAL = 0.001      # x diagonal: new surface this close to M_o still lies on it
+#: (p95, mean) degrees: the band figures' bars, and what M_e itself must meet to count as smooth in the band
+SMOOTH_BAND = (8.0, 3.0)
 
 
 class CaseFiles:
@@ -166,6 +174,15 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
     ring = band_faces(v_o, f_o, seam, eps1) & ~band_faces(v_o, f_o, seam, 0.8 * eps1)
     out["reference_ring_deviation"] = band_figures(v_o, f_o, ring, (ref_v, ref_f, ref_n), orig,
                                                    samples // 4, seed)["normal_mean"]
+
+    # The band figures compare face normals with M_e's interpolated normals; M_e's own faces score
+    # above zero against them wherever its facets are coarse for its curvature. Scored as a result
+    # is, M_e says how smooth the reference itself is in the band: the bars on the band figures
+    # hold where M_e itself meets them (``reference_smooth``).
+    own = band_figures(ref_v, ref_f, band_faces(ref_v, ref_f, seam, eps1), (ref_v, ref_f, ref_n), orig,
+                       samples, seed)
+    out.update(reference_normal_p95=own["normal_p95"], reference_normal_mean=own["normal_mean"])
+    out["reference_smooth"] = bool(own["normal_p95"] <= SMOOTH_BAND[0] and own["normal_mean"] <= SMOOTH_BAND[1])
 
     exact = exact_figures(fused.vertices, fused.faces, bands[""], exact_reference(files, original),
                           (ref_v, ref_f, ref_n), samples, seed)

@@ -136,9 +136,11 @@ def _largest(values: list[float]) -> float:
 
 def _boundary_figures(renders: list[dict], inside, image: str) -> dict:
     """Across the boundary of ``inside(render)`` in the ``image`` renders: CIEDE2000 of adjacent
-    pixel pairs (after, and the same pairs before), and per view the ring gap after, before and
-    added (the largest magnitude over the views; ``ring_gap_original`` is the worst view's)."""
-    de, de_orig, gaps, gaps_orig = [], [], [], []
+    pixel pairs (after, the same pairs before, and per pair what the edit added: after minus
+    before, on a patterned texture the part of the step the pattern does not explain), and per
+    view the ring gap after, before and added (the largest magnitude over the views;
+    ``ring_gap_original`` is the worst view's)."""
+    de, de_orig, de_added, gaps, gaps_orig = [], [], [], [], []
     for r in renders:
         mask = inside(r)
         after, before = r[image], r[image.replace("after", "before")]
@@ -148,12 +150,14 @@ def _boundary_figures(renders: list[dict], inside, image: str) -> dict:
             de.append(delta_e2000(lab_after[ra, ca], lab_after[rb, cb]))
             both = r["covered_before"][ra, ca] & r["covered_before"][rb, cb]
             de_orig.append(delta_e2000(lab_before[ra, ca][both], lab_before[rb, cb][both]))
+            de_added.append(de[-1][both] - de_orig[-1])
         rings = seam_rings(mask, r["covered"], r["depth"])
         gaps.append(ring_gap(after, rings))
         # the same rings in the original's render: what the texture itself differs by there
         gaps_orig.append(ring_gap(before, tuple(ring & r["covered_before"] for ring in rings)))
     de = np.concatenate(de) if de else np.zeros(0)
     de_orig = np.concatenate(de_orig) if de_orig else np.zeros(0)
+    de_added = np.concatenate(de_added) if de_added else np.zeros(0)
     finite = [k for k, g in enumerate(gaps) if np.isfinite(g)]
     worst = max(finite, key=lambda k: abs(gaps[k])) if finite else None
     nan = float("nan")
@@ -162,6 +166,8 @@ def _boundary_figures(renders: list[dict], inside, image: str) -> dict:
             "de_p95": float(np.percentile(de, 95)) if len(de) else nan,
             "de_original_median": float(np.median(de_orig)) if len(de_orig) else nan,
             "de_original_p95": float(np.percentile(de_orig, 95)) if len(de_orig) else nan,
+            "de_added_median": float(np.median(de_added)) if len(de_added) else nan,
+            "de_added_p95": float(np.percentile(de_added, 95)) if len(de_added) else nan,
             "ring_gap": gaps[worst] if worst is not None else nan,
             "ring_gap_original": gaps_orig[worst] if worst is not None else nan,
             "ring_gap_added": _largest([g - o for g, o in zip(gaps, gaps_orig)])}
@@ -209,7 +215,8 @@ def seam_figures(renders: list[dict]) -> dict:
     foot = _boundary_figures(renders, departed, "after")
     albedo = _boundary_figures(renders, departed, "after_albedo")
     out = {"seam_pixel_pairs": seam["pixel_pairs"]}
-    out.update({f"seam_{k}": seam[k] for k in ("de_median", "de_p95", "de_original_median", "de_original_p95")})
+    out.update({f"seam_{k}": seam[k] for k in ("de_median", "de_p95", "de_original_median", "de_original_p95",
+                                               "de_added_median", "de_added_p95")})
     out.update({k: seam[k] for k in ("ring_gap", "ring_gap_original", "ring_gap_added")})
     out.update({f"seam_albedo_{k}": seam_albedo[k] for k in ("de_median", "de_p95", "ring_gap_added")})
     out.update({f"foot_{k}": foot[k] for k in ("pixel_pairs", "de_median", "de_p95", "ring_gap_added")})

@@ -41,8 +41,17 @@ def quick(tmp_path_factory):
 
 
 def test_cases_cover_the_suite(shared_meshes):
-    cases = suite_cases(shared_meshes)
+    everything = suite_cases(shared_meshes)
+    twins = [c for c in everything if "twin_of" in c.tags]
+    cases = [c for c in everything if "twin_of" not in c.tags]
     assert len(cases) >= 40
+    # every mesh has one fine-reference twin: its case's spec with M_e at more cells, nothing else
+    assert sorted(c.mesh for c in twins) == sorted({c.mesh for c in cases})
+    for twin in twins:
+        case = next(c for c in cases if c.name == twin.tags["twin_of"])
+        assert twin.name == case.name + "-fine" and twin.spec["lifter"]["options"]["resolution"] > 96
+        assert {k: v for k, v in twin.spec.items() if k not in ("lifter", "prompt")} == \
+            {k: v for k, v in case.spec.items() if k != "prompt"}
     assert [c.name for c in suite_cases(shared_meshes, quick=True)] == sorted(QUICK, key=[c.name for c in cases].index)
     assert set(TESTED) <= set(QUICK)
     assert {c.mesh for c in cases} >= {"spot", "bob", "fish", "torus", "penguin", "cube", "capsule"}
@@ -74,6 +83,9 @@ def test_quick_suite_writes_its_report(quick):
         assert g["verbatim_far"] == 1.0 and g["far_faces"] > 0
         assert 0 < g["exact_normal_mean"] <= g["exact_normal_p95"] < 45      # the procedural edit's floor
         assert 0 < g["exact_chamfer_ratio"] < 1
+        # M_e's own facets against its smooth normals: above zero, and what "smooth in the band" reads
+        assert 0 < g["reference_normal_mean"] <= g["reference_normal_p95"] < 45
+        assert g["reference_smooth"] == (g["reference_normal_p95"] <= 8 and g["reference_normal_mean"] <= 3)
         assert g["boolean_band_normal_p95"] > g["band_normal_p95"] or record["status"] == "rejected"
 
 
@@ -322,11 +334,15 @@ def test_ring_gap_reads_the_seam_not_the_silhouette_or_the_texture():
                          "covered_before": covered, **flat}])
     assert fig["ring_gap"] < -10 and fig["ring_gap_original"] == pytest.approx(fig["ring_gap"])
     assert abs(fig["ring_gap_added"]) < 1e-6
+    # the pattern's own step is in every pixel pair across the seam, before as after: nothing added
+    assert fig["seam_de_p95"] > 10 and fig["seam_de_original_p95"] == pytest.approx(fig["seam_de_p95"])
+    assert abs(fig["seam_de_added_median"]) < 1e-6 and abs(fig["seam_de_added_p95"]) < 1e-6
     # a dark halo the edit made inside the seam: added in full
     halo = np.where(new[..., None], grey(0.3), grey(0.6))
     fig = seam_figures([{"after": halo, "before": grey(0.6), "new": new, "covered": covered, "depth": depth,
                          "covered_before": covered, **flat}])
     assert fig["ring_gap_added"] < -10
+    assert fig["seam_de_added_p95"] > 10 and fig["seam_de_original_p95"] < 1e-6
     assert abs(fig["seam_albedo_ring_gap_added"]) < 1e-6        # shading alone: the material is continuous
     fig = seam_figures([{"after": halo, "before": grey(0.6), "new": new, "covered": covered, "depth": depth,
                          "covered_before": covered, **dict(flat, after_albedo=halo, before_albedo=grey(0.6))}])
