@@ -168,27 +168,8 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
         figures = band_figures(mesh.vertices, mesh.faces, bands[name], (ref_v, ref_f, ref_n), orig, samples, seed)
         out.update({name + _FIGURE_NAMES.get(k, f"band_{k}"): val for k, val in figures.items()})
     out["band_chamfer_ratio"] = out["band_chamfer"] / max(out["boolean_band_chamfer"], 1e-12)
-    # Where the band meets the frozen surface (its outer fifth) the result must be M_o; a reference
-    # that does not lie on M_o there (a coarse re-meshing of thin parts) sets a floor under every
-    # band figure that no blend can go below: measured, so cases can be judged with it in view.
-    ring = band_faces(v_o, f_o, seam, eps1) & ~band_faces(v_o, f_o, seam, 0.8 * eps1)
-    out["reference_ring_deviation"] = band_figures(v_o, f_o, ring, (ref_v, ref_f, ref_n), orig,
-                                                   samples // 4, seed)["normal_mean"]
-
-    # The band figures compare face normals with M_e's interpolated normals; M_e's own faces score
-    # above zero against them wherever its facets are coarse for its curvature. Scored as a result
-    # is, M_e says how smooth the reference itself is in the band: the bars on the band figures
-    # hold where M_e itself meets them (``reference_smooth``).
-    own = band_figures(ref_v, ref_f, band_faces(ref_v, ref_f, seam, eps1), (ref_v, ref_f, ref_n), orig,
-                       samples, seed)
-    out.update(reference_normal_p95=own["normal_p95"], reference_normal_mean=own["normal_mean"])
-    out["reference_smooth"] = bool(own["normal_p95"] <= SMOOTH_BAND[0] and own["normal_mean"] <= SMOOTH_BAND[1])
-
-    exact = exact_figures(fused.vertices, fused.faces, bands[""], exact_reference(files, original),
-                          (ref_v, ref_f, ref_n), samples, seed)
-    out.update(exact_normal_p95=exact["normal_p95"], exact_normal_mean=exact["normal_mean"],
-               exact_chamfer=exact["distance_mean"] / diag)
-    out["exact_chamfer_ratio"] = out["exact_chamfer"] / max(out["boolean_band_chamfer"], 1e-12)
+    out.update(floor_figures(files, original, orig, (fused.vertices, fused.faces, bands[""]), (ref_v, ref_f, ref_n),
+                             (seam, eps1), out["boolean_band_chamfer"], samples, seed))
 
     tree = cKDTree(seam)
     for name, (v, f) in (("", (fused.vertices, fused.faces)), ("boolean_", (boolean.vertices, boolean.faces)),
@@ -199,6 +180,35 @@ def geometry_metrics(files: CaseFiles, original: TexturedMesh, samples: int = 20
         in_band = tree.query(v[angles.edges].mean(axis=1))[0] < eps1
         out[f"{name}dihedral_band_p95"] = float(np.percentile(angles.degrees[in_band], 95)) if in_band.any() else 0.0
     out["removed_volume"] = 1.0 - signed_volume(fused.vertices, fused.faces) / signed_volume(v_o, f_o)
+    return out
+
+
+def floor_figures(files: CaseFiles, original: TexturedMesh, orig: tuple, result: tuple, reference: tuple,
+                  seam: tuple, boolean_chamfer: float, samples: int, seed: int) -> dict:
+    """What the band figures are judged against, scored as a result is: how far M_e is from M_o
+    where the result must be M_o (``orig``, cleaned), M_e's own faces against its smooth normals,
+    and the exact shape over the result's band (``result`` = vertices, faces, band mask);
+    ``reference`` is M_e's (vertices, faces, normals), ``seam`` (V_in, eps1)."""
+    (v_o, f_o), (ref_v, ref_f, _), (seam, eps1) = orig, reference, seam
+    diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0)))
+    # Where the band meets the frozen surface (its outer fifth) the result must be M_o; a reference
+    # that does not lie on M_o there (a coarse re-meshing of thin parts) sets a floor under every
+    # band figure that no blend can go below: measured, so cases can be judged with it in view.
+    ring = band_faces(v_o, f_o, seam, eps1) & ~band_faces(v_o, f_o, seam, 0.8 * eps1)
+    out = {"reference_ring_deviation": band_figures(v_o, f_o, ring, reference, orig, samples // 4, seed)["normal_mean"]}
+
+    # The band figures compare face normals with M_e's interpolated normals; M_e's own faces score
+    # above zero against them wherever its facets are coarse for its curvature. Scored as a result
+    # is, M_e says how smooth the reference itself is in the band: the bars on the band figures
+    # hold where M_e itself meets them (``reference_smooth``).
+    own = band_figures(ref_v, ref_f, band_faces(ref_v, ref_f, seam, eps1), reference, orig, samples, seed)
+    out.update(reference_normal_p95=own["normal_p95"], reference_normal_mean=own["normal_mean"])
+    out["reference_smooth"] = bool(own["normal_p95"] <= SMOOTH_BAND[0] and own["normal_mean"] <= SMOOTH_BAND[1])
+
+    exact = exact_figures(*result, exact_reference(files, original), reference, samples, seed)
+    out.update(exact_normal_p95=exact["normal_p95"], exact_normal_mean=exact["normal_mean"],
+               exact_chamfer=exact["distance_mean"] / diag)
+    out["exact_chamfer_ratio"] = out["exact_chamfer"] / max(boolean_chamfer, 1e-12)
     return out
 
 
