@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.files import atomic_path, read_image, write_image, write_json
+from ..render.passes import captioned
 from ..texture.seam import delta_e_map
 
 ROW_HEIGHT = 160
@@ -85,31 +86,19 @@ def value(record: dict, key: str):
 # Pictures
 # ----------------------------------------------------------------------------------------
 
-def _panel(image: np.ndarray, caption: str, height: int) -> np.ndarray:
-    from PIL import Image, ImageDraw
-
-    img = np.clip(np.asarray(image, np.float32)[..., :3], 0, 1)
-    width = max(1, int(round(img.shape[1] * height / img.shape[0])))
-    pil = Image.fromarray((img * 255).astype(np.uint8)).resize((width, height), Image.LANCZOS)
-    draw = ImageDraw.Draw(pil)
-    draw.rectangle([0, 0, width, 13], fill=(255, 255, 255))
-    draw.text((3, 1), caption, fill=(0, 0, 0))
-    return np.asarray(pil, np.float32) / 255.0
-
-
 def contact_row(folder, renders: list[dict], height: int = ROW_HEIGHT) -> Path:
     """``fidelity_row.png`` of a case: before | after | close-up | seam heat map | texture dE map."""
     folder = Path(folder)
     panels = []
     for name, caption in (("before_reference.png", "before"), ("after_reference.png", "after")):
         if (folder / name).is_file():
-            panels.append(_panel(read_image(folder / name), caption, height))
+            panels.append(captioned(read_image(folder / name), caption, height))
     if renders:
         r = renders[0]
-        panels.append(_panel(r["after"], "close-up (GLB)", height))
+        panels.append(captioned(r["after"], "close-up (GLB)", height))
         if (folder / "seam_heatmap_closeup.png").is_file():
-            panels.append(_panel(read_image(folder / "seam_heatmap_closeup.png"), "seam heat map", height))
-        panels.append(_panel(delta_e_map(r["after"], r["before"], r["covered"] & r["covered_before"]),
+            panels.append(captioned(read_image(folder / "seam_heatmap_closeup.png"), "seam heat map", height))
+        panels.append(captioned(delta_e_map(r["after"], r["before"], r["covered"] & r["covered_before"]),
                              "texture dE00 vs M_o", height))
     row = np.concatenate(panels, axis=1) if panels else np.ones((height, height, 3), np.float32)
     return write_image(folder / "fidelity_row.png", row)

@@ -11,7 +11,7 @@ from ..edit.backends import reference_view
 from ..io.color import to_srgb
 from ..io.files import read_image, write_image
 from ..render import cameras
-from ..render.passes import mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr
+from ..render.passes import captioned, mitsuba_mesh, normal_to_rgb, render_mesh_pass, render_pbr
 from ..spec import EditSpec
 from ..texture.seam import delta_e_map
 
@@ -76,21 +76,23 @@ def seam_heatmap(vertices: np.ndarray, faces: np.ndarray, view) -> np.ndarray:
 
 
 def write_summary(out: Path) -> Path:
-    """summary.png: reference | edited | fused (reference view), then the close-up before | after
-    (same view, same lights) | normals (Boolean, blended) | seam heat map (dihedral angles) |
-    texture heat map (CIEDE2000 of after against before), each row scaled to one height."""
-    def row(names: list[str], height: int) -> np.ndarray:
-        images = []
-        for name in names:
-            img = read_image(out / name)[..., :3]
-            step = max(1, int(round(img.shape[0] / height)))
-            images.append(img[::step, ::step])
-        h = min(i.shape[0] for i in images)
-        return np.concatenate([i[:h] for i in images], axis=1)
+    """summary.png, captioned: reference | edited | fused (reference view), then the close-up
+    before | after (same view, same lights) | normals (Boolean, blended) | seam heat map
+    (dihedral angles) | texture heat map (CIEDE2000 of after against before); both rows as wide."""
+    def row(panels: list[tuple[str, str]], height: int) -> np.ndarray:
+        return np.concatenate([captioned(read_image(out / name), caption, height) for name, caption in panels], axis=1)
 
-    top = row(["reference.png", "edited.png", "after_reference.png"], 256)
-    bottom = row(["before_closeup.png", "after_closeup.png", "normals_closeup.png", "seam_heatmap_closeup.png",
-                  "texture_heatmap_closeup.png"], 192)
+    bottom = row([("before_closeup.png", "close-up, before"), ("after_closeup.png", "after"),
+                  ("normals_closeup.png", "normals: Boolean | blended"),
+                  ("seam_heatmap_closeup.png", "dihedral: 0 blue, 60+ deg red"),
+                  ("texture_heatmap_closeup.png", "dE00 to before: 0 blue, 10+ red")], SUMMARY_HEIGHT)
+    top = row([("reference.png", "before (reference view)"), ("edited.png", "edited image"),
+               ("after_reference.png", "after: the fused GLB")], 2 * SUMMARY_HEIGHT)
     width = max(top.shape[1], bottom.shape[1])
     pad = lambda a: np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0)), constant_values=1.0)  # noqa: E731
     return write_image(out / "summary.png", np.concatenate([pad(top), pad(bottom)], axis=0))
+
+
+#: Height of the summary's close-up row; the reference-view row above it is twice as high, so
+#: that its three square panels are as wide as the six below
+SUMMARY_HEIGHT = 192

@@ -173,6 +173,19 @@ def normal_to_rgb(normal: np.ndarray, coverage: np.ndarray | None = None) -> np.
     return img
 
 
+def captioned(image: np.ndarray, caption: str, height: int) -> np.ndarray:
+    """``image`` (sRGB floats) resized to ``height`` pixels, its caption on a white strip at the top."""
+    from PIL import Image, ImageDraw
+
+    img = np.clip(np.asarray(image, np.float32)[..., :3], 0, 1)
+    width = max(1, int(round(img.shape[1] * height / img.shape[0])))
+    pil = Image.fromarray((img * 255).astype(np.uint8)).resize((width, height), Image.LANCZOS)
+    draw = ImageDraw.Draw(pil)
+    draw.rectangle([0, 0, width, 13], fill=(255, 255, 255))
+    draw.text((3, 1), caption, fill=(0, 0, 0))
+    return np.asarray(pil, np.float32) / 255.0
+
+
 def camera_from_scene(path: str, params: dict | None = None):
     """The first sensor of a Mitsuba scene XML (loaded with ``params``, its ``<default>``
     values) as a :class:`~cm_mitsuba.spec.Camera`."""
