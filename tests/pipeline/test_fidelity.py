@@ -1,11 +1,11 @@
 """The fidelity suite and the batch runner: metrics read from files, failures isolated, Ray and not.
 
-One case of the quick subset (the built-in cube, fast settings) runs once for the module
-through ``bench/fidelity.py --quick --cases`` (so the batch runner, the metrics and the report
-all run for real); the other tests reuse its case folder, copying it before corrupting
-anything. The subset's cases on real meshes (Spot, the torus) add meshes, not code paths, and
-~60 s each to the test run: the pipeline runs on real meshes in tests/pipeline/test_pipeline.py
-and notebooks/05, and the suite itself measures them (bench/fidelity.py).
+One case of the quick subset (fast settings) runs once for the module through
+``bench/fidelity.py --quick --cases`` (so the batch runner, the metrics and the report all run
+for real); the other tests reuse its case folder, copying it before corrupting anything. It is
+Spot's (textured) where the shared meshes are there, else the built-in cube's: at fast settings
+the cube's band folds at its rim and the guard's retries take ~50 s more (docs/geometry_fidelity.md,
+round 16), which the retry tests of tests/geometry cover already.
 """
 from __future__ import annotations
 
@@ -25,10 +25,11 @@ from cm_mitsuba.fidelity import metrics as FM
 from cm_mitsuba.fidelity.cases import QUICK, suite_cases
 from cm_mitsuba.fidelity.report import value
 from cm_mitsuba.io.files import load_glb_parts, load_mesh, load_object, write_json, write_mesh
+from meshes import SHARED_MESHES
 
 ROOT = Path(__file__).resolve().parents[2]
-#: the quick subset's cases this module runs
-TESTED = ("cube-0",)
+#: the quick subset's case this module runs (a textured one)
+TESTED = ("spot-4",) if SHARED_MESHES.is_dir() else ("cube-0",)
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +103,7 @@ def _original(folder: Path):
 
 
 def test_geometry_metrics_read_the_files(quick, tmp_path):
-    folder = _copy(quick, "cube-0", tmp_path)
+    folder = _copy(quick, TESTED[0], tmp_path)
     original = _original(folder)
     before = FM.geometry_metrics(FM.CaseFiles(folder), original)
     assert before["valid"] and before["self_intersecting_pairs"] == 0
@@ -145,7 +146,7 @@ def test_a_copied_batch_folder_is_read_where_it_is(quick, tmp_path):
 def test_texture_metrics_read_the_glb(quick, tmp_path):
     import trimesh
 
-    folder = _copy(quick, "cube-0", tmp_path)
+    folder = _copy(quick, TESTED[0], tmp_path)
     original = _original(folder)
     parts = load_glb_parts(folder / "fused.glb")
     seam = np.load(folder / "geometry" / "seam_points.npy")
@@ -164,7 +165,8 @@ def test_texture_metrics_read_the_glb(quick, tmp_path):
     factors_only = type(new)(new.vertices, new.faces, uv=new.uv, texture=new.texture, roughness=1.0, metallic=1.0)
     read = FM.seam_figures(FM.render_closeups(dict(parts, new=as_texture), original, views, spp=8))
     dark = FM.seam_figures(FM.render_closeups(dict(parts, new=factors_only), original, views, spp=8))
-    assert abs(dark["ring_gap"]) > 10 and abs(good["ring_gap"]) < 5 and abs(read["ring_gap"]) < 5
+    # (the gap the edit added: on Spot the rings straddle its patches before any edit)
+    assert abs(dark["ring_gap_added"]) > 10 and abs(good["ring_gap_added"]) < 5 and abs(read["ring_gap_added"]) < 5
     assert dark["seam_de_median"] > good["seam_de_median"]
     # and the figures come from the file: a GLB whose new texture is inverted measures differently
     scene = trimesh.load(folder / "fused.glb", force="scene", process=False)
