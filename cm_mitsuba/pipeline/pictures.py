@@ -75,6 +75,11 @@ def seam_heatmap(vertices: np.ndarray, faces: np.ndarray, view) -> np.ndarray:
     return colour * cov + (1 - cov)
 
 
+#: Height of the summary's close-up row; the reference-view row above it is twice as high, so
+#: that its three square panels are as wide as the six below
+SUMMARY_HEIGHT = 192
+
+
 def write_summary(out: Path) -> Path:
     """summary.png, captioned: reference | edited | fused (reference view), then the close-up
     before | after (same view, same lights) | normals (Boolean, blended) | seam heat map
@@ -91,8 +96,3 @@ def write_summary(out: Path) -> Path:
     width = max(top.shape[1], bottom.shape[1])
     pad = lambda a: np.pad(a, ((0, 0), (0, width - a.shape[1]), (0, 0)), constant_values=1.0)  # noqa: E731
     return write_image(out / "summary.png", np.concatenate([pad(top), pad(bottom)], axis=0))
-
-
-#: Height of the summary's close-up row; the reference-view row above it is twice as high, so
-#: that its three square panels are as wide as the six below
-SUMMARY_HEIGHT = 192
