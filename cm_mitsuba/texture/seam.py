@@ -155,19 +155,15 @@ def _boundary_figures(renders: list[dict], inside, image: str) -> dict:
         gaps.append(ring_gap(after, rings))
         # the same rings in the original's render: what the texture itself differs by there
         gaps_orig.append(ring_gap(before, tuple(ring & r["covered_before"] for ring in rings)))
-    de = np.concatenate(de) if de else np.zeros(0)
-    de_orig = np.concatenate(de_orig) if de_orig else np.zeros(0)
-    de_added = np.concatenate(de_added) if de_added else np.zeros(0)
     finite = [k for k, g in enumerate(gaps) if np.isfinite(g)]
     worst = max(finite, key=lambda k: abs(gaps[k])) if finite else None
     nan = float("nan")
-    return {"pixel_pairs": int(len(de)),
-            "de_median": float(np.median(de)) if len(de) else nan,
-            "de_p95": float(np.percentile(de, 95)) if len(de) else nan,
-            "de_original_median": float(np.median(de_orig)) if len(de_orig) else nan,
-            "de_original_p95": float(np.percentile(de_orig, 95)) if len(de_orig) else nan,
-            "de_added_median": float(np.median(de_added)) if len(de_added) else nan,
-            "de_added_p95": float(np.percentile(de_added, 95)) if len(de_added) else nan,
+    out = {"pixel_pairs": int(sum(len(d) for d in de))}
+    for name, parts in (("de", de), ("de_original", de_orig), ("de_added", de_added)):
+        values = np.concatenate(parts) if parts else np.zeros(0)
+        out[f"{name}_median"] = float(np.median(values)) if len(values) else nan
+        out[f"{name}_p95"] = float(np.percentile(values, 95)) if len(values) else nan
+    return {**out,
             "ring_gap": gaps[worst] if worst is not None else nan,
             "ring_gap_original": gaps_orig[worst] if worst is not None else nan,
             "ring_gap_added": _largest([g - o for g, o in zip(gaps, gaps_orig)])}
