@@ -116,6 +116,8 @@ class GeometryConfig:
     remesh_iterations  remeshing passes of the band per binding (4)
     bind_every         keep the grid of the lowest recent loss, checked this often (250)
     settle             put the band back on M_t where M_e keeps its shape (True)
+    follow             with settle: the band takes M_e's own surface where that is closer
+                       to M_e's normals than the grid's level set (True)
     keep_coincident    M_o's faces that M_e lies on stay frozen (True)
     seed               seeds the views' jitter and the samplers
     progress           show a progress bar (quiet when not a TTY)
@@ -139,6 +141,7 @@ class GeometryConfig:
     remesh_iterations: int = 4
     bind_every: int = 250
     settle: bool = True
+    follow: bool = True
     keep_coincident: bool = True
     seed: int = 0
     progress: bool = True

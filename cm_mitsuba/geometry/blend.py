@@ -31,9 +31,10 @@ from ..spec import Operation
 from .boolean import ORIGINAL, BooleanMergeError, BooleanResult, boolean_merge, new_defects, refine_mesh, validate_operand
 from ..render.cameras import View, rig
 from ..errors import InvalidResult, ctrl_c_stops
-from ..mesh.core import Surface, checked_arrays, isin, unit_rows, vertex_normals, within
+from ..mesh.core import Surface, barycentric, checked_arrays, isin, unit_rows, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
+from .metrics import angles_between
 from ..render.passes import render_mesh_passes
 from ..mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
 from ..fields.sdfgrid import MeshDistance, SDFGrid
@@ -316,6 +317,15 @@ FREEZE_GAP = 0.0005
 #: diagonal) of it, and fades over to the level set by twice this: at the coincident zone's 0.2%
 #: it pulled the same tail back onto M_o (finding 39).
 SETTLE_GAP = 0.001
+#: :func:`follow` moves a bound vertex onto M_e where the level set lies within this (x the
+#: diagonal) of it: the grid's rounding of M_e's fillet is ~0.1%.
+FOLLOW_GAP = 0.003
+#: ... up to a spread of its vertex normals over the face below (degrees): fully, then fading out
+FOLLOW_SPREAD = (5.0, 15.0)
+#: The band's other candidates are settled within this: M_e's tail 0.05-0.1% off M_o is followed,
+#: not handed back to M_o (followed, then settled within SETTLE_GAP, bob-2-fine's band scored 8.27
+#: deg p95 against 7.89).
+FOLLOW_SETTLE_GAP = 0.0005
 
 
 def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.ndarray], among: np.ndarray,
@@ -404,15 +414,81 @@ def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: 
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Remesh the free band toward ``target_edge`` with its vertices projected onto the field's zero
     set (a grid or a :class:`MeshBlendField`); with ``reference = (the Boolean's Surface, M_e's
-    Surface, seam)``, then :func:`settle` it where the reference keeps the Boolean's shape."""
+    Surface, seam, ramp)``, then :func:`follow` M_e where that brings the band closer to its
+    normals (``ramp``: the freedom's, None: never) and :func:`settle` it where the reference keeps
+    the Boolean's shape."""
     sdf, grad = numpy_field(field) if isinstance(field, SDFGrid) else (field.sdf, field.grad)
     result = remesh_band(vertices, faces, free, target_edge, iterations=iterations,
                          project=lambda p: project_to_sdf(p, sdf, grad, steps=4))
     v = result.vertices
     if reference is not None:
-        v = settle(v, result.faces, result.free_mask, *reference)
+        boolean, reference_surface, seam, ramp = reference
+        f, band = result.faces, result.free_mask
+        settled = settle(v, f, band, boolean, reference_surface, seam)
+        if ramp is None:
+            v = settled
+        else:
+            # Following M_e, or leaving its tail 0.05-0.1% off M_o on the level set, suits a
+            # reference finer than the grid and lost ~1 deg p95 on a coarse, misaligned one (finding
+            # 45): of the three, the band takes the one closest to M_e's normals (p95 first) among
+            # those no farther than the settled one on either figure.
+            normals = vertex_normals(reference_surface.vertices, reference_surface.faces)
+            weight = freedom(_nearest(vertices[free], v), _nearest(vertices[~free], v), ramp)
+            options = [settled] + [settle(x, f, band, boolean, reference_surface, seam, tolerance=FOLLOW_SETTLE_GAP)
+                                   for x in (v, follow(v, band, reference_surface, normals, weight))]
+            figures = [normal_deviation(x, f, band, reference_surface, normals) for x in options]
+            v = options[min((k for k in range(3) if np.all(figures[k] <= figures[0])), key=lambda k: tuple(figures[k]))]
     v = untangle(v, result.faces, result.free_mask, sdf, grad)
     return v, result.faces, result.free_mask
+
+
+def _nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(N,) distance from each query to the nearest of ``points`` (inf when there are none)."""
+    return cKDTree(points).query(queries)[0] if len(points) else np.full(len(queries), np.inf)
+
+
+def follow(vertices: np.ndarray, free: np.ndarray, reference: Surface, normals: np.ndarray, weight: np.ndarray,
+           reach: float = FOLLOW_GAP) -> np.ndarray:
+    """Free vertices moved onto their closest point on the reference, by ``weight`` (their freedom).
+
+    The grid's level set is a trilinear reading of M_e's distances: it rounds M_e's fillet and
+    curved edges by up to ~0.1% of the diagonal, and a band bound to it was 0.6-0.9 deg (mean) off
+    M_e's normals beyond M_e's own facets all across the band (finding 45). Where the level set
+    lies within half of ``reach`` (x the diagonal) of M_e, and M_e's vertex ``normals`` turn little
+    over the face there (:data:`FOLLOW_SPREAD`), the band takes M_e's surface, fading out to ``reach``;
+    the freedom fades it toward the frozen surface, as the warm start's field does.
+    """
+    v = vertices.copy()
+    idx = np.flatnonzero(free & (weight > 0))
+    if len(idx) == 0:
+        return v
+    vr, fr = reference.vertices, reference.faces
+    sq, face, on_reference = reference.closest(v[idx])
+    n = normals[fr[face]]
+    # where M_e's normals turn by more than its facets follow, the grid's rounding is the better surface
+    spread = np.max([angles_between(n[:, k], n[:, (k + 1) % 3]) for k in range(3)], axis=0)
+    lo, hi = FOLLOW_SPREAD
+    diag = float(np.linalg.norm(vr.max(0) - vr.min(0)))
+    w = (weight[idx] * np.clip(2.0 - 2.0 * np.sqrt(sq) / (reach * diag), 0.0, 1.0)
+         * np.clip((hi - spread) / (hi - lo), 0.0, 1.0))
+    v[idx] += w[:, None] * (on_reference - v[idx])
+    return v
+
+
+def normal_deviation(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, reference: Surface,
+                     normals: np.ndarray) -> np.ndarray:
+    """(p95, area-weighted mean) degrees between the normals of the faces with a free vertex and the
+    reference's interpolated vertex ``normals`` at their centroids' closest points."""
+    f = faces[free[faces].any(axis=1)]
+    if len(f) == 0:
+        return np.zeros(2)
+    tri = vertices[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    _, face, point = reference.closest(tri.mean(axis=1))
+    corners = reference.faces[face]
+    smooth = np.einsum("nk,nkd->nd", barycentric(point, reference.vertices[corners]), normals[corners])
+    angle = angles_between(n, smooth)
+    return np.array([np.percentile(angle, 95), np.average(angle, weights=np.linalg.norm(n, axis=1) + 1e-30)])
 
 
 def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: Surface, reference: Surface,
@@ -706,8 +782,8 @@ class _Binder:
         self.cfg, self.start = cfg, start
         self.initial = grid.to_numpy()
         seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
-        self.surfaces = ((Surface(boolean.vertices, boolean.faces), Surface(*reference), seam)
-                         if cfg.settle else None)
+        self.surfaces = ((Surface(boolean.vertices, boolean.faces), Surface(*reference), seam,
+                          cfg.falloff * regions.eps1 if cfg.follow else None) if cfg.settle else None)
 
     def bound(self, values: np.ndarray, run: list[float], stopped: bool, spent: dict,
               exact: MeshBlendField | None = None, rounds: int = 4) -> BlendResult:

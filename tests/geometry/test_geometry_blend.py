@@ -314,6 +314,72 @@ def test_poisson_targets_take_the_reference_shape_inside_the_mask():
     assert to_target < 0.06 * to_boolean             # measured 0.029
 
 
+def _sphere(subdivisions: int):
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    return np.asarray(sphere.vertices), np.asarray(sphere.faces, np.int64)
+
+
+@pytest.mark.parametrize("reference_subdivisions, offset, weight, moved", [
+    (5, 0.001, 1.0, 1.0), (5, 0.001, 0.5, 0.5), (5, 0.001, 0.0, 0.0), (5, 0.01, 1.0, 0.0), (1, 0.001, 1.0, 0.0)])
+def test_following_takes_the_reference_where_it_is_fine_and_near(reference_subdivisions, offset, weight, moved):
+    """A band on a level set 0.1% of the diagonal off a fine reference (normals turning ~1 deg
+    over a face) goes onto it, by its freedom; 1% off (beyond FOLLOW_GAP) it stays, and on a
+    coarse reference (normals turning ~30 deg over a face: its facets are farther from its own
+    smooth shape than the grid's rounding) it stays too."""
+    from cm_mitsuba.mesh.core import Surface, vertex_normals
+
+    v_e, f_e = _sphere(reference_subdivisions)
+    v, f = _sphere(3)
+    diag = float(np.linalg.norm(v_e.max(0) - v_e.min(0)))
+    lifted = v * (1 + offset * diag)
+    reference = Surface(v_e, f_e)
+    out = geometry_blend.follow(lifted, np.ones(len(v), bool), reference, vertex_normals(v_e, f_e),
+                                np.full(len(v), weight))
+    before, after = reference.distance(lifted), reference.distance(out)
+    assert np.median(1 - after / before) == pytest.approx(moved, abs=0.01)
+
+
+def test_normal_deviation_reads_the_reference_normals_not_its_facets():
+    """A band on the smooth sphere is closer to a fine icosphere's interpolated normals than the
+    coarse band's own faceting: the figure the binding compares its two candidates by."""
+    from cm_mitsuba.mesh.core import Surface, vertex_normals
+
+    v_e, f_e = _sphere(4)
+    reference = Surface(v_e, f_e)
+    normals = vertex_normals(v_e, f_e)
+    fine, coarse = _sphere(5), _sphere(2)
+    figures = [geometry_blend.normal_deviation(v, f, np.ones(len(v), bool), reference, normals) for v, f in (fine, coarse)]
+    assert figures[0][0] < 0.5 * figures[1][0] and figures[0][1] < 0.5 * figures[1][1]
+    assert np.all(geometry_blend.normal_deviation(*fine, np.zeros(len(fine[0]), bool), reference, normals) == 0)
+
+
+def test_a_band_bound_beside_a_fine_reference_follows_it_closer():
+    """M_e at 160 marching-cubes cells is finer than the band's grid: bound to the warm start's
+    level set, the band is rounded off it; following M_e where that brings the band closer to its
+    normals (GeometryConfig.follow) lowers both band figures (measured 7.42 / 2.60 deg without,
+    7.25 / 2.50 with), and the result is a valid blend either way."""
+    from cm_mitsuba.geometry.metrics import band_faces, band_figures
+    from cm_mitsuba.mesh import objects
+    from cm_mitsuba.mesh.core import vertex_normals
+
+    ball = objects.sphere(subdivisions=5)
+    edit = procedural.insertion(ball.vertices, ball.faces, "sphere", direction=(0.25, 0.35, 1.0), size=0.15,
+                                resolution=160)
+    v_e, f_e = edit.reference
+    figures = []
+    for follow in (False, True):
+        boolean, blend = fuse_geometry(edit.original, edit.region, edit.reference, edit.operation,
+                                       GeometryConfig(iterations=0, image_size=48, progress=False, follow=follow))
+        assert not blend.rejected
+        band = band_faces(blend.vertices, blend.faces, boolean.seam_points, blend.regions.eps1)
+        figures.append(band_figures(blend.vertices, blend.faces, band, (v_e, f_e, vertex_normals(v_e, f_e)),
+                                    edit.original))
+    off, on = figures
+    assert on["normal_p95"] < off["normal_p95"] and on["normal_mean"] < off["normal_mean"]
+
+
 @pytest.mark.parametrize("offset, kept", [(0.0003, 0.0), (0.0015, 0.6), (0.003, 1.0)])
 def test_settling_hands_to_the_boolean_only_what_lies_on_it(offset, kept):
     """Band vertices on a reference 0.03% of the diagonal off M_t go onto M_t (the grid only
