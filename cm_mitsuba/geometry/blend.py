@@ -409,34 +409,49 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
 # --------------------------------------------------------------- the binding
 
 
+@dataclass(frozen=True, repr=False)
+class BandReference:
+    """What a bound band is settled against and may follow: the Boolean's and M_e's surfaces,
+    M_e's vertex normals (computed once for every binding), the seam ``(V_in, r0, r1)`` that
+    :func:`settle` keeps clear of, and the freedom's ``ramp`` (None: never :func:`follow` M_e)."""
+
+    boolean: Surface
+    reference: Surface
+    normals: np.ndarray
+    seam: tuple[np.ndarray, float, float]
+    ramp: float | None
+
+    def __repr__(self) -> str:
+        return (f"BandReference(boolean={len(self.boolean.faces)} faces, reference={len(self.reference.faces)} faces, "
+                f"ramp={self.ramp})")
+
+
 def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: SDFGrid | MeshBlendField,
-              target_edge: float, iterations: int, reference: tuple | None = None
+              target_edge: float, iterations: int, reference: BandReference | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Remesh the free band toward ``target_edge`` with its vertices projected onto the field's zero
-    set (a grid or a :class:`MeshBlendField`); with ``reference = (the Boolean's Surface, M_e's
-    Surface, seam, ramp)``, then :func:`follow` M_e where that brings the band closer to its
-    normals (``ramp``: the freedom's, None: never) and :func:`settle` it where the reference keeps
-    the Boolean's shape."""
+    set (a grid or a :class:`MeshBlendField`); with a :class:`BandReference`, then :func:`follow`
+    M_e where that brings the band closer to its normals and :func:`settle` it where the reference
+    keeps the Boolean's shape."""
     sdf, grad = numpy_field(field) if isinstance(field, SDFGrid) else (field.sdf, field.grad)
     result = remesh_band(vertices, faces, free, target_edge, iterations=iterations,
                          project=lambda p: project_to_sdf(p, sdf, grad, steps=4))
     v = result.vertices
     if reference is not None:
-        boolean, reference_surface, seam, ramp = reference
+        boolean, surface, normals, seam = reference.boolean, reference.reference, reference.normals, reference.seam
         f, band = result.faces, result.free_mask
-        settled = settle(v, f, band, boolean, reference_surface, seam)
-        if ramp is None:
+        settled = settle(v, f, band, boolean, surface, seam)
+        if reference.ramp is None:
             v = settled
         else:
             # Following M_e, or leaving its tail 0.05-0.1% off M_o on the level set, suits a
             # reference finer than the grid and lost ~1 deg p95 on a coarse, misaligned one (finding
             # 45): of the three, the band takes the one closest to M_e's normals (p95 first) among
             # those no farther than the settled one on either figure.
-            normals = vertex_normals(reference_surface.vertices, reference_surface.faces)
-            weight = freedom(_nearest(vertices[free], v), _nearest(vertices[~free], v), ramp)
-            options = [settled] + [settle(x, f, band, boolean, reference_surface, seam, tolerance=FOLLOW_SETTLE_GAP)
-                                   for x in (v, follow(v, band, reference_surface, normals, weight))]
-            figures = [normal_deviation(x, f, band, reference_surface, normals) for x in options]
+            weight = freedom(_nearest(vertices[free], v), _nearest(vertices[~free], v), reference.ramp)
+            options = [settled] + [settle(x, f, band, boolean, surface, seam, tolerance=FOLLOW_SETTLE_GAP)
+                                   for x in (v, follow(v, band, surface, normals, weight))]
+            figures = [normal_deviation(x, f, band, surface, normals) for x in options]
             v = options[min((k for k in range(3) if np.all(figures[k] <= figures[0])), key=lambda k: tuple(figures[k]))]
     v = untangle(v, result.faces, result.free_mask, sdf, grad)
     return v, result.faces, result.free_mask
@@ -534,7 +549,7 @@ def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: S
 
 def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: SDFGrid | MeshBlendField,
                     target_edge: float, iterations: int, rounds: int = 4,
-                    reference: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+                    reference: BandReference | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """:func:`bind_band`, then where the bound band is still folded or crosses itself (a part
     thinner than the grid resolves, a crease the level set rounds off), the Boolean's vertices
     around it are frozen and the band is bound again, in a neighbourhood that grows each round.
@@ -782,8 +797,9 @@ class _Binder:
         self.cfg, self.start = cfg, start
         self.initial = grid.to_numpy()
         seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
-        self.surfaces = ((Surface(boolean.vertices, boolean.faces), Surface(*reference), seam,
-                          cfg.falloff * regions.eps1 if cfg.follow else None) if cfg.settle else None)
+        self.surfaces = BandReference(Surface(boolean.vertices, boolean.faces), Surface(*reference),
+                                      vertex_normals(*reference), seam,
+                                      cfg.falloff * regions.eps1 if cfg.follow else None) if cfg.settle else None
 
     def bound(self, values: np.ndarray, run: list[float], stopped: bool, spent: dict,
               exact: MeshBlendField | None = None, rounds: int = 4) -> BlendResult:
