@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "cm_mitsuba"
 PLUGINS = ROOT / "plugins"
 
-BASE = ("errors", "llvm", "config", "spec")                    # importable from every layer
+BASE = ("errors", "llvm", "config", "spec", "parallel")                  # importable from every layer
 TOP = ("cli", "commands", "variant", "__init__")       # may import every layer (variant registers the plugins)
 LAYERS = ("mesh", "fields", "plugins", "io", "render", "edit", "geometry", "texture", "fidelity", "pipeline")
 

@@ -31,7 +31,8 @@ from ..spec import Operation
 from .boolean import ORIGINAL, BooleanMergeError, BooleanResult, boolean_merge, new_defects, refine_mesh, validate_operand
 from ..render.cameras import View, rig
 from ..errors import InvalidResult, ctrl_c_stops
-from ..mesh.core import Surface, barycentric, checked_arrays, isin, unit_rows, vertex_normals, within
+from ..parallel import concurrently
+from ..mesh.core import Surface, barycentric, checked_arrays, isin, position_ids, unit_rows, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .metrics import angles_between
@@ -448,7 +449,9 @@ def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: 
             # reference finer than the grid and lost ~1 deg p95 on a coarse, misaligned one (finding
             # 45): of the three, the band takes the one closest to M_e's normals (p95 first) among
             # those no farther than the settled one on either figure.
-            weight = freedom(_nearest(vertices[free], v), _nearest(vertices[~free], v), reference.ramp)
+            weight = np.zeros(len(v))      # read at the band's vertices only (5.6k of 78k at 100k faces)
+            weight[band] = freedom(_nearest(vertices[free], v[band]), _nearest(vertices[~free], v[band]),
+                                   reference.ramp)
             options = [settled] + [settle(x, f, band, boolean, surface, seam, tolerance=FOLLOW_SETTLE_GAP)
                                    for x in (v, follow(v, band, surface, normals, weight))]
             figures = [normal_deviation(x, f, band, surface, normals) for x in options]
@@ -721,9 +724,13 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     if cfg.iterations == 0:
         return binder.warm(losses, interrupted, timings) if cfg.warm_start else binder.bound(
             best_values, losses, interrupted, timings)
-    result = binder.bound(best_values, losses, interrupted, timings)
-    if cfg.warm_start:
-        result.warm = binder.warm([], False, {"setup": timings["setup"], "loop": 0.0})
+    if not cfg.warm_start:
+        return binder.bound(best_values, losses, interrupted, timings)
+    # the warm start needs nothing from the loop: it is bound beside the optimised band
+    t0 = time.perf_counter()
+    result, result.warm = concurrently(lambda: binder.bound(best_values, losses, interrupted, timings),
+                                       lambda: binder.warm([], False, {"setup": timings["setup"], "loop": 0.0}))
+    result.timings["bind"] = time.perf_counter() - t0
     return result
 
 
@@ -963,11 +970,10 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
         # parts of the band back to the Boolean (refrozen) keeps the Boolean's crease there:
         # then the safer settings are tried too.
         clean = False
-        for blend, settings in ((optimised.warm, {**changes, "iterations": 0}), (optimised, changes)):
-            if blend is None:
-                continue
-            blend = frame.from_unit(replace(blend, warm=None), boolean)
-            defects, score, figures = guard.judge(blend)
+        candidates = [(frame.from_unit(replace(blend, warm=None), boolean), settings) for blend, settings in
+                      ((optimised.warm, {**changes, "iterations": 0}), (optimised, changes)) if blend is not None]
+        verdicts = guard.judge([blend for blend, _ in candidates])
+        for (blend, settings), (defects, score, figures) in zip(candidates, verdicts):
             attempts.append({"settings": frame.settings_from_unit(settings), "defects": defects,
                              "refrozen": int(blend.refrozen), "iterations": blend.iterations_run,
                              "field": blend.bound_to, "kept": False, "figures": figures})
@@ -977,9 +983,8 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
                 clean |= blend.refrozen == 0
         interrupted |= blend.interrupted
         losses = blend.losses or losses
+        # the optimised band's binding time is the wall-clock of both candidates' (bound side by side)
         spent = {k: spent.get(k, 0.0) + blend.timings.get(k, 0.0) for k in ("setup", "loop", "bind")}
-        if optimised.warm is not None:
-            spent["bind"] += optimised.warm.timings["bind"]
         if clean or interrupted:
             break
     if valid:
@@ -1028,28 +1033,36 @@ def _checked_boolean(original: tuple[np.ndarray, np.ndarray], region, operation:
 
 class _Guard:
     """What :func:`fuse_geometry` asks of each candidate: no new defects, and a seam no worse than
-    the plain Boolean's (whose figures are measured once, for the first valid candidate)."""
+    the plain Boolean's (whose figures are measured once per band radius)."""
 
     def __init__(self, boolean: BooleanResult, reference, original):
         self.boolean, self.reference, self.original = boolean, reference, original
-        self.plain: dict | None = None
+        self.plain: dict[float, dict] = {}
         self.seconds = 0.0
 
-    def judge(self, blend: BlendResult) -> tuple[list[str], float | None, dict]:
-        """(why the candidate is refused, its :func:`seam_score` when it is not, its :func:`seam_figures`)."""
+    def judge(self, blends: list[BlendResult]) -> list[tuple[list[str], float | None, dict]]:
+        """Per candidate (of one setting: one band radius), side by side: why it is refused, its
+        :func:`seam_score` when it is not, and its :func:`seam_figures`."""
         t0 = time.perf_counter()
-        b = self.boolean
-        defects = new_defects(blend.vertices, blend.faces, *self.original, embedded=(b.vertices, b.faces))
-        score, figures = None, {}
-        if not defects:
-            figure = lambda v, f: seam_figures(v, f, b, blend.regions.eps1, self.reference, self.original)  # noqa: E731
-            if self.plain is None:
-                self.plain = figure(b.vertices, b.faces)
-            figures = figure(blend.vertices, blend.faces)
-            defects = worse_than(figures, self.plain)
-            score = None if defects else seam_score(figures, self.plain)
+        b, eps1 = self.boolean, blends[0].regions.eps1
+
+        def figures_of(v, f) -> dict:
+            return seam_figures(v, f, b, eps1, self.reference, self.original)
+
+        def checked(blend: BlendResult) -> tuple[list[str], dict]:
+            defects = new_defects(blend.vertices, blend.faces, *self.original, embedded=(b.vertices, b.faces))
+            return defects, {} if defects else figures_of(blend.vertices, blend.faces)
+
+        plain = [] if eps1 in self.plain else [lambda: figures_of(b.vertices, b.faces)]
+        done = concurrently(*plain, *(lambda blend=blend: checked(blend) for blend in blends))
+        if plain:
+            self.plain[eps1] = done.pop(0)
+        verdicts = []
+        for defects, figures in done:
+            defects = defects or worse_than(figures, self.plain[eps1])
+            verdicts.append((defects, None if defects else seam_score(figures, self.plain[eps1]), figures))
         self.seconds += time.perf_counter() - t0
-        return defects, score, figures
+        return verdicts
 
 
 def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference, original) -> dict:
@@ -1112,11 +1125,10 @@ class UnitFrame:
 
     def from_unit(self, blend: BlendResult, boolean: BooleanResult) -> BlendResult:
         """The blend in the Boolean's frame: vertices it kept are the Boolean's, bit for bit."""
-        from ..mesh.core import position_ids
-
         ids_out, ids_in = position_ids(blend.vertices, self.to_unit(boolean.vertices))
-        first = dict(zip(ids_in[::-1].tolist(), range(len(ids_in) - 1, -1, -1)))
-        source = np.array([first.get(i, -1) for i in ids_out.tolist()], np.int64)
+        first = np.full(max(ids_out.max(initial=-1), ids_in.max(initial=-1)) + 1, -1, np.int64)
+        first[ids_in[::-1]] = np.arange(len(ids_in) - 1, -1, -1)      # the first of equal positions
+        source = first[ids_out]
         v = blend.vertices * self.scale + self.centre
         kept = source >= 0
         v[kept] = boolean.vertices[source[kept]]

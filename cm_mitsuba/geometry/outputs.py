@@ -1,7 +1,6 @@
 """Outputs of geometry blending: fused meshes, per-view supervision images, loss curve, seam report."""
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +8,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..mesh.checks import self_intersecting_face_pairs
+from ..parallel import concurrently
 from .boolean import BooleanResult
 from .blend import BlendResult
 from ..io.files import write_image, write_json, write_mesh, write_npy
@@ -39,10 +39,10 @@ def geometry_report(boolean: BooleanResult, blend: BlendResult, reference: tuple
     # the original's own, and a full search of a large mesh costs more than the blend)
     common = dict(seam_points=boolean.seam_points, seam_radius=0.02 * diag, seed=seed,
                   check_self_intersections=original is None)
-    fused = seam_metrics(blend.vertices, blend.faces, blend.band_mask, ref.vertices, ref.faces,
-                         boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
-    plain = seam_metrics(boolean.vertices, boolean.faces, blend.boolean_free, ref.vertices, ref.faces,
-                         boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
+    fused, plain = concurrently(*(lambda v=v, f=f, band=band: seam_metrics(
+        v, f, band, ref.vertices, ref.faces, boolean_vertices=boolean.vertices, original_vertices=v_o, **common)
+        for v, f, band in ((blend.vertices, blend.faces, blend.band_mask),
+                           (boolean.vertices, boolean.faces, blend.boolean_free))))
     if original is not None:
         for name, (v, f) in (("fused", (blend.vertices, blend.faces)), ("boolean", (boolean.vertices, boolean.faces))):
             match = verbatim_faces(v, f, *original)[0]
@@ -83,18 +83,24 @@ def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendR
                           views: int | None = None) -> dict:
     """Write fused.{ply,obj,glb}, boolean.ply, band.npy, per-view images, loss_curve.png, geometry.json."""
     out = Path(out)
-    # matplotlib's first import and draw take ~1 s, mostly while the meshes are written and the
-    # report computed (numpy, which lets the thread run): drawn beside them, not after
-    with ThreadPoolExecutor(1) as pool:
-        curve = pool.submit(write_loss_curve, out / "loss_curve.png", blend.losses) if blend.losses else None
-        report = _written_outputs(out, boolean, blend, reference, original, views)
-        if curve is not None:
-            report["files"].append(str(curve.result()))
+    # matplotlib's first import and draw take ~1 s: drawn beside the meshes' writing and the report
+    report, curve = concurrently(lambda: _written_outputs(out, boolean, blend, reference, original, views),
+                                 lambda: write_loss_curve(out / "loss_curve.png", blend.losses) if blend.losses else None)
+    if curve is not None:
+        report["files"].append(str(curve))
     write_json(out / "geometry.json", report)
     return report
 
 
 def _written_outputs(out: Path, boolean: BooleanResult, blend: BlendResult, reference, original, views) -> dict:
+    # the files and the report read the same arrays and nothing of each other: side by side
+    files, report = concurrently(lambda: _written_files(out, boolean, blend, views),
+                                 lambda: geometry_report(boolean, blend, reference, original))
+    report["files"] = [str(f) for f in files]
+    return report
+
+
+def _written_files(out: Path, boolean: BooleanResult, blend: BlendResult, views) -> list[Path]:
     files = [write_mesh(out / f"fused.{ext}", blend.vertices, blend.faces) for ext in ("ply", "obj", "glb")]
     files.append(write_mesh(out / "boolean.ply", boolean.vertices, boolean.faces))
     files.append(write_npy(out / "band.npy", blend.band_mask))
@@ -105,9 +111,7 @@ def _written_outputs(out: Path, boolean: BooleanResult, blend: BlendResult, refe
                   "n_hat": normal_to_rgb(n_hat, cov), "mask": t.mask_opt.astype(np.float32)}
         for name, img in images.items():
             files.append(write_image(out / "views" / f"view{k}_{name}.png", img))
-    report = geometry_report(boolean, blend, reference, original)
-    report["files"] = [str(f) for f in files]
-    return report
+    return files
 
 
 def write_loss_curve(path: Path, losses: list[float]) -> Path:

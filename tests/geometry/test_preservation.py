@@ -431,3 +431,34 @@ def test_the_demo_glb_writes_its_constant_roughness_as_the_factor(demo_run):
     assert "metallicRoughnessTexture" not in new
     assert (new["roughnessFactor"], new["metallicFactor"]) == pytest.approx((0.6, 0.0))
     assert glb_problems(out / "fused.glb") == [] and constant_channel_problems(out / "fused.glb") == []
+
+
+@pytest.mark.guard
+def test_candidates_bound_and_judged_side_by_side_are_the_ones_made_in_turn(monkeypatch):
+    """The warm start is bound beside the optimised band and the candidates judged side by side
+    (cm_mitsuba.parallel); its band and its guard figures are bit for bit the ones made one after
+    the other. (The optimised band itself differs between any two runs in the last digits: the
+    loop's multi-threaded sums.)"""
+    from cm_mitsuba import parallel
+    from cm_mitsuba.geometry import blend as geometry_blend
+
+    honest = geometry_blend.blend_geometry
+    runs = {}
+    for alone in (True, False):
+        warm = []
+
+        def keeping_the_warm_start(boolean, v, f, config, *args, **kwargs):
+            result = honest(boolean, v, f, config, *args, **kwargs)
+            warm.append((result.warm.vertices.copy(), result.warm.faces.copy()))
+            return result
+
+        monkeypatch.setattr(geometry_blend, "blend_geometry", keeping_the_warm_start)
+        monkeypatch.setattr(parallel, "serial", lambda alone=alone: alone)
+        _, blend = geometry_blend.fuse_geometry(*_small_case()[:2], _small_case()[2], "union",
+                                                GeometryConfig(iterations=20, progress=False))
+        runs[alone] = warm[0], blend.attempts[0]
+    (v_alone, f_alone), attempt_alone = runs[True]
+    (v_side, f_side), attempt_side = runs[False]
+    assert np.array_equal(v_alone, v_side) and np.array_equal(f_alone, f_side)
+    assert attempt_alone["settings"] == {"iterations": 0}
+    assert attempt_alone["figures"] == attempt_side["figures"] and attempt_alone["score"] == attempt_side["score"]

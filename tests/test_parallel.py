@@ -1,0 +1,55 @@
+"""cm_mitsuba.parallel: independent steps side by side, failures handed back whole."""
+import threading
+import time
+
+import pytest
+
+from cm_mitsuba import parallel
+from cm_mitsuba.parallel import concurrently
+
+
+def test_the_calls_run_side_by_side_and_come_back_in_order(monkeypatch):
+    """Each call waits for the others at a barrier: run one after the other they would time out."""
+    monkeypatch.delenv("CM_MITSUBA_THREADS", raising=False)
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
+    meet = threading.Barrier(3, timeout=20)
+
+    def step(k):
+        meet.wait()
+        return k, threading.current_thread() is threading.main_thread()
+
+    results = concurrently(*(lambda k=k: step(k) for k in range(3)))
+    assert [k for k, _ in results] == [0, 1, 2]
+    assert [main for _, main in results] == [True, False, False]      # the first runs in the caller's thread
+
+
+def test_the_first_failure_in_call_order_is_raised_once_every_call_has_ended(monkeypatch):
+    monkeypatch.delenv("CM_MITSUBA_THREADS", raising=False)
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
+    ended = []
+
+    def slow():
+        time.sleep(0.3)
+        ended.append("slow")
+        return 1
+
+    def fails(exc):
+        raise exc
+
+    with pytest.raises(ValueError, match="first"):
+        concurrently(slow, lambda: fails(ValueError("first")), lambda: fails(KeyError("second")))
+    assert ended == ["slow"]
+
+
+@pytest.mark.parametrize("env, cores", [("1", 2), (None, 1)])
+def test_one_core_runs_the_calls_in_turn(monkeypatch, env, cores):
+    """The batch runner gives each case one core (CM_MITSUBA_THREADS=1): no threads then."""
+    if env is None:
+        monkeypatch.delenv("CM_MITSUBA_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("CM_MITSUBA_THREADS", env)
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: cores)
+    order = []
+    results = concurrently(*(lambda k=k: order.append((k, threading.current_thread().name)) or k for k in range(3)))
+    assert results == [0, 1, 2] and [k for k, _ in order] == [0, 1, 2]
+    assert {name for _, name in order} == {threading.main_thread().name}
