@@ -17,7 +17,8 @@ property channels: input index and source tag), and vertices that come from an i
 unchanged carry the caller's float64 coordinates bit for bit.
 
 Inputs are cleaned (:func:`clean_mesh`); operands are re-oriented (:func:`orient_outward`)
-and validated; M_o's defects are judged by where they are (:func:`original_defects`).
+and validated; M_o's defects are judged by where they are (:func:`original_defects`; its
+self-intersections are looked for beside the Boolean).
 Bad meshes fail with one :class:`MeshDefectError` naming the defect instead of an empty
 manifold or a deep library error. numpy, scipy, libigl and manifold3d.
 """
@@ -31,7 +32,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ..errors import BadInput
+from ..errors import BadInput, CMError
+from ..parallel import concurrently
 from ..spec import Operation
 from ..mesh.checks import (MeshDefectError, as_mesh_arrays, box_pairs, describe_where, directed_edges,
                            edge_keys, edge_report, mesh_defects, self_intersecting_face_pairs, triangles_intersect,
@@ -324,21 +326,22 @@ def _boundary_loops(f: np.ndarray, n: int) -> list[np.ndarray]:
 
 
 def original_defects(vertices: np.ndarray, faces: np.ndarray, operands: list[tuple[np.ndarray, np.ndarray]],
-                     work_radius: float, check_self_intersections: bool = True
-                     ) -> tuple[list[str], list[str], list[np.ndarray]]:
-    """Defects of M_o judged by where they are: ``(errors, notes, far_holes)``.
+                     work_radius: float) -> tuple[list[str], list[str], list[np.ndarray], np.ndarray | None]:
+    """Defects of M_o judged by where they are: ``(errors, notes, far_holes, near)``.
 
     Empty, non-finite, non-manifold or inconsistently oriented meshes are errors
-    anywhere (the Boolean cannot take them). A hole (a loop of boundary edges) or a
-    self-intersecting face pair closer than ``work_radius`` to an operand's surface is an
-    error naming the faces and where they are; farther ones are notes: they stay in
-    the result as they are. ``far_holes`` are the far loops' directed edges.
+    anywhere (the Boolean cannot take them). A hole (a loop of boundary edges) closer than
+    ``work_radius`` to an operand's surface is an error naming where it is; farther ones are
+    notes: they stay in the result as they are. ``far_holes`` are the far loops' directed
+    edges, ``near`` (F,) the faces within ``work_radius`` of an operand (None after a fatal
+    defect): M_o's self-intersecting pairs are judged by it in the same way, once they are
+    found (:func:`boolean_merge` looks for them beside the Boolean).
     """
     v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
     defects = mesh_defects(v, f, check_self_intersections=False)
     fatal = [d for d in defects if not d.startswith(("open boundary", "negative volume", "zero volume"))]
     if fatal:
-        return fatal, [], []
+        return fatal, [], [], None
     errors, notes, far_holes = [], [], []
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
     dist = _distance_to(v, operands)
@@ -364,19 +367,24 @@ def original_defects(vertices: np.ndarray, faces: np.ndarray, operands: list[tup
             far_holes.append(loop)
     if not errors and not far_holes:
         errors += [d for d in defects if d.startswith(("negative volume", "zero volume"))]
-    if check_self_intersections and not errors:
-        pairs = self_intersecting_face_pairs(v, f)
-        close = face_near[pairs].any(axis=1)
-        if close.any():
-            p = pairs[close]
-            errors.append(f"self-intersection: {len(p)} pairs of non-adjacent faces intersect within "
-                          f"{work_radius:.3g} of the edit (e.g. faces {p[0, 0]} and {p[0, 1]} at "
-                          f"{describe_where(tri[p[0]])}); repair the surface there or move the edit")
-        if (~close).any():
-            p = pairs[~close]
-            notes.append(f"original: {len(p)} self-intersecting face pairs far from the edit (e.g. faces "
-                         f"{p[0, 0]} and {p[0, 1]} at {describe_where(tri[p[0]])}) are left as they are")
-    return errors, notes, far_holes
+    return errors, notes, far_holes, face_near
+
+
+def _intersections_judged(pairs: np.ndarray, tri: np.ndarray, near: np.ndarray, work_radius: float
+                          ) -> tuple[list[str], list[str]]:
+    """M_o's self-intersecting face ``pairs`` as (errors: those with a face ``near`` the edit, notes: the others)."""
+    errors, notes = [], []
+    close = near[pairs].any(axis=1)
+    if close.any():
+        p = pairs[close]
+        errors.append(f"self-intersection: {len(p)} pairs of non-adjacent faces intersect within "
+                      f"{work_radius:.3g} of the edit (e.g. faces {p[0, 0]} and {p[0, 1]} at "
+                      f"{describe_where(tri[p[0]])}); repair the surface there or move the edit")
+    if (~close).any():
+        p = pairs[~close]
+        notes.append(f"original: {len(p)} self-intersecting face pairs far from the edit (e.g. faces "
+                     f"{p[0, 0]} and {p[0, 1]} at {describe_where(tri[p[0]])}) are left as they are")
+    return errors, notes
 
 
 def boolean_proxy(vertices: np.ndarray, faces: np.ndarray, near: np.ndarray, far_holes: list[np.ndarray],
@@ -676,10 +684,36 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
 
     diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0))) if len(v_o) else 0.0
     radius = WORK_RADIUS * diag if work_radius is None else float(work_radius)
-    errors, found, far_holes = original_defects(v_o, f_o, surfaces, radius, check_self_intersections)
+    errors, found, far_holes, near_edit = original_defects(v_o, f_o, surfaces, radius)
     if errors:
         raise MeshDefectError("original cannot enter a Boolean: " + "; ".join(errors))
-    notes += found
+    # The Boolean needs only M_o's holes: its self-intersections (1.5 s of a 100k-face mesh) are
+    # looked for beside it and judged after it, and where they are near the edit they are named
+    # even when they made the Boolean fail.
+    pairs, (merged, failure) = concurrently(
+        lambda: self_intersecting_face_pairs(v_o, f_o) if check_self_intersections else np.zeros((0, 2), np.int64),
+        lambda: _caught(lambda: _merged(v_o, f_o, kept_o, operands, operation, far_holes, diag)))
+    errors, more = _intersections_judged(pairs, v_o[f_o], near_edit, radius)
+    if errors:
+        raise MeshDefectError("original cannot enter a Boolean: " + "; ".join(errors))
+    if failure is not None:
+        raise failure
+    vertices, faces, face_source, vertex_source, source_index, seam = merged
+    return BooleanResult(vertices, faces, face_source, vertex_source, source_index, seam, operation,
+                         tuple(notes + found + more))
+
+
+def _caught(call):
+    """``(call(), None)``, or ``(None, the package's error it raised)``."""
+    try:
+        return call(), None
+    except CMError as exc:
+        return None, exc
+
+
+def _merged(v_o, f_o, kept_o, operands: dict, operation: Operation, far_holes, diag: float):
+    """:func:`boolean_merge` once M_o's defects are judged: the merged arrays and the seam."""
+    surfaces = [(v, f) for v, f, _ in operands.values()]
     near = near_faces(v_o, f_o, surfaces, NEAR_GAP * diag)
     proxy_v, proxy_f = boolean_proxy(v_o, f_o, near, far_holes, PROXY_DEPTH * diag)
 
@@ -712,9 +746,7 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
         _check_difference(face_source, bits, "region")
     else:
         _check_union(face_source, bits, operation)
-    seam = np.flatnonzero(_popcount(bits) >= 2)
-    return BooleanResult(vertices, faces, face_source, vertex_source, source_index, seam, operation,
-                         tuple(notes))
+    return vertices, faces, face_source, vertex_source, source_index, np.flatnonzero(_popcount(bits) >= 2)
 
 
 def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float,

@@ -19,7 +19,7 @@ import trimesh
 
 import cm_mitsuba.geometry.boolean as boolean_module
 from cm_mitsuba.config import GeometryConfig
-from cm_mitsuba.geometry.boolean import boolean_merge, new_defects, orient_outward
+from cm_mitsuba.geometry.boolean import BooleanMergeError, boolean_merge, new_defects, orient_outward
 from cm_mitsuba.mesh.checks import MeshDefectError, clean_mesh, mesh_defects
 from cm_mitsuba.mesh.core import signed_volume
 from cm_mitsuba.io.files import load_object
@@ -165,6 +165,23 @@ def test_defects_inside_the_edit_region_are_refused_with_where(cube, kind, messa
     region = cylinder(0.2, 1.0, [0.0, -1.0, 0.0]) if kind == "hole" else cylinder(0.3, 1.0, [0.3, -1.0, 0.0])
     with pytest.raises(MeshDefectError, match="original cannot enter a Boolean: " + message):
         boolean_merge((v, f), region, "union")
+
+
+@pytest.mark.parametrize("defect", [True, False])
+def test_a_boolean_that_failed_on_a_self_intersecting_original_names_the_self_intersection(cube, defect,
+                                                                                           monkeypatch):
+    """M_o's self-intersections are looked for beside the Boolean: when the Boolean fails and M_o
+    crosses itself under the edit, that is the error named (it is the cause to fix); on a clean M_o
+    the Boolean's own error comes through."""
+    v, f = _with_far_defect(*cube, "self-intersection") if defect else cube
+
+    def failing(*args, **kwargs):
+        raise BooleanMergeError("the Boolean failed")
+
+    monkeypatch.setattr(boolean_module, "_merged", failing)
+    expected = (MeshDefectError, "self-intersection: .* within") if defect else (BooleanMergeError, "the Boolean failed")
+    with pytest.raises(expected[0], match=expected[1]):
+        boolean_merge((v, f), cylinder(0.3, 1.0, [0.3, -1.0, 0.0]), "union")
 
 
 def test_new_defects_ignores_what_the_original_already_had(cube):
