@@ -98,7 +98,7 @@ def _fuse(case: dict, tree: Path, out: Path, iterations: int) -> tuple[float, di
     t0 = time.perf_counter()
     run = subprocess.run([sys.executable, "-m", "cm_mitsuba.cli", "fuse", case["original"], case["region"],
                           case["reference"], "--iterations", str(iterations), "--out", str(out), "--quiet", "--json"],
-                         capture_output=True, text=True, env=env)
+                         capture_output=True, text=True, env=env, cwd=out.parent)   # not a tree's root: -m reads cwd first
     wall = time.perf_counter() - t0
     if run.returncode not in (0, 1):
         return wall, (run.stderr.strip().splitlines() or ["no message"])[-1]
