@@ -95,13 +95,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..geometry.boolean import new_defects, orient_outward
-from ..mesh.checks import clean_mesh
-from ..mesh.core import signed_volume
+from ..mesh.checks import clean_mesh, mesh_validity
+from ..mesh.core import closest_points, sample_surface, signed_volume, unit_rows, verbatim_faces, vertex_normals
 from ..io.color import delta_e2000, lab_from_srgb
 from ..io.files import InputError, load_glb_parts, load_mesh, read_image
-from ..mesh.core import closest_points, sample_surface, unit_rows, verbatim_faces, vertex_normals
 from ..geometry.metrics import angles_between, band_faces, band_figures, dihedral_angles
-from ..mesh.checks import mesh_validity
 from ..mesh.objects import TexturedMesh
 from ..texture.seam import closeup_views, render_closeups, seam_figures
 
