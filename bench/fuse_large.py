@@ -1,10 +1,11 @@
 """Benchmark: ``cm-mitsuba fuse`` end to end on large real meshes, and what it spends outside the loop.
 
 For each mesh (the largest shared ones, and a ~100k-face one made by subdividing the penguin
-twice), a cylinder is inserted along the normal at the top (the fish: on its flank; procedural.insertion: M_r, and
-M_e as the smooth union re-meshed by marching cubes); the three meshes are written to PLY
-and ``cm-mitsuba fuse`` runs on them in a fresh process, default settings. Reported per
-mesh: wall-clock of the command, the optimisation loop's share, the stages' timings.
+twice), a cylinder is inserted along the normal at the top, or into the fish's flank
+(procedural.insertion: M_r, and M_e as the smooth union re-meshed by marching cubes); the
+three meshes are written to PLY and ``cm-mitsuba fuse`` runs on them in a fresh process,
+default settings. Reported per mesh: wall-clock of the command, the optimisation loop's
+share, the stages' timings.
 
     python bench/fuse_large.py [--meshes fish penguin100k] [--iterations 1000] [--repeat 3]
                                [--baseline DIR]
@@ -98,7 +99,8 @@ def _fuse(case: dict, tree: Path, out: Path, iterations: int) -> tuple[float, di
     t0 = time.perf_counter()
     run = subprocess.run([sys.executable, "-m", "cm_mitsuba.cli", "fuse", case["original"], case["region"],
                           case["reference"], "--iterations", str(iterations), "--out", str(out), "--quiet", "--json"],
-                         capture_output=True, text=True, env=env, cwd=out.parent)   # not a tree's root: -m reads cwd first
+                         capture_output=True, text=True, env=env,
+                         cwd=out.parent)      # not a tree's root: ``-m`` imports from the working directory first
     wall = time.perf_counter() - t0
     if run.returncode not in (0, 1):
         return wall, (run.stderr.strip().splitlines() or ["no message"])[-1]
@@ -115,7 +117,8 @@ def _summary(runs: list[tuple[float, dict | str]]) -> dict:
     return {"exit": 1 if report["rejected"] else 0, "runs": len(walls),
             "wall_s": round(float(np.median(walls)), 1), "wall_s_runs": [round(w, 1) for w in walls],
             "loop_s": round(float(np.median([r["timings"]["loop"] for r in reports])), 1),
-            "outside_loop_share": round(float(np.median([1 - r["timings"]["loop"] / w for r, w in zip(reports, walls)])), 3),
+            "outside_loop_share": round(float(np.median([1 - r["timings"]["loop"] / w
+                                                         for r, w in zip(reports, walls)])), 3),
             "timings": {k: float(np.median([r["timings"][k] for r in reports])) for k in report["timings"]},
             "output": report["output"], "refrozen": report["refrozen"],
             "dihedral_seam_max": report["fused"]["dihedral_seam_max"],

@@ -84,8 +84,9 @@ def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendR
     """Write fused.{ply,obj,glb}, boolean.ply, band.npy, per-view images, loss_curve.png, geometry.json."""
     out = Path(out)
     # matplotlib's first import and draw take ~1 s: drawn beside the meshes' writing and the report
+    curve_path = out / "loss_curve.png"
     report, curve = concurrently(lambda: _written_outputs(out, boolean, blend, reference, original, views),
-                                 lambda: write_loss_curve(out / "loss_curve.png", blend.losses) if blend.losses else None)
+                                 lambda: write_loss_curve(curve_path, blend.losses) if blend.losses else None)
     if curve is not None:
         report["files"].append(str(curve))
     write_json(out / "geometry.json", report)
