@@ -455,7 +455,8 @@ def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: 
             options = [settled] + [settle(x, f, band, boolean, surface, seam, tolerance=FOLLOW_SETTLE_GAP)
                                    for x in (v, follow(v, band, surface, normals, weight))]
             figures = [normal_deviation(x, f, band, surface, normals) for x in options]
-            v = options[min((k for k in range(3) if np.all(figures[k] <= figures[0])), key=lambda k: tuple(figures[k]))]
+            no_worse = [k for k in range(3) if np.all(figures[k] <= figures[0])]
+            v = options[min(no_worse, key=lambda k: tuple(figures[k]))]
     v = untangle(v, result.faces, result.free_mask, sdf, grad)
     return v, result.faces, result.free_mask
 
