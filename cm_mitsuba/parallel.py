@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import threading
-from typing import Callable, TypeVar
+from typing import Callable, Generic, TypeVar
 
 T = TypeVar("T")
 
@@ -21,6 +21,49 @@ def serial() -> bool:
     return os.environ.get("CM_MITSUBA_THREADS", "").strip() == "1" or (os.cpu_count() or 1) < 2
 
 
+class Beside(Generic[T]):
+    """``call()`` started now in a thread of its own, for a step whose result is needed only later.
+
+    :meth:`result` waits for it and returns its value or raises its exception. Where :func:`serial`,
+    nothing runs until :meth:`result` is asked for. :meth:`settle` waits for a call that is running
+    and never starts one: what a caller that fails before it needs the result does, so no step is
+    left running behind it. Ctrl-C while waiting raises at once (the thread is a daemon).
+    """
+
+    def __init__(self, call: Callable[[], T]):
+        self._call = call
+        self._value: T | None = None
+        self._error: BaseException | None = None
+        self._done = False
+        self._thread: threading.Thread | None = None
+        if not serial():
+            self._thread = threading.Thread(target=self._run, name="cm-mitsuba-step", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self._value = self._call()
+        except BaseException as exc:  # noqa: BLE001  (handed to the caller's thread by result())
+            self._error = exc
+        self._done = True
+
+    def settle(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    def result(self) -> T:
+        if self._thread is None and not self._done:
+            self._run()
+        self.settle()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+    def __repr__(self) -> str:
+        state = "done" if self._done else "running" if self._thread is not None else "not started"
+        return f"Beside({getattr(self._call, '__name__', 'call')}, {state})"
+
+
 def concurrently(*calls: Callable[[], T]) -> list[T]:
     """Each call's result, in order. The first call runs in this thread, each other one in a thread
     of its own beside it (one after the other where :func:`serial`). Every call has ended when
@@ -29,23 +72,10 @@ def concurrently(*calls: Callable[[], T]) -> list[T]:
     once; the others' threads are daemons and do not hold the process up."""
     if len(calls) < 2 or serial():
         return [call() for call in calls]
-    results: list = [None] * len(calls)
-    errors: list[BaseException | None] = [None] * len(calls)
-
-    def run(k: int) -> None:
-        try:
-            results[k] = calls[k]()
-        except BaseException as exc:  # noqa: BLE001  (handed to the caller's thread below)
-            errors[k] = exc
-
-    threads = [threading.Thread(target=run, args=(k,), name=f"cm-mitsuba-step-{k}", daemon=True)
-               for k in range(1, len(calls))]
-    for thread in threads:
-        thread.start()
-    run(0)
-    for thread in threads:
-        thread.join()
-    for exc in errors:
-        if exc is not None:
-            raise exc
-    return results
+    others = [Beside(call) for call in calls[1:]]
+    try:
+        first = calls[0]()
+    finally:
+        for other in others:
+            other.settle()
+    return [first] + [other.result() for other in others]

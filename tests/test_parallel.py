@@ -5,7 +5,7 @@ import time
 import pytest
 
 from cm_mitsuba import parallel
-from cm_mitsuba.parallel import concurrently
+from cm_mitsuba.parallel import Beside, concurrently
 
 
 def test_the_calls_run_side_by_side_and_come_back_in_order(monkeypatch):
@@ -53,3 +53,25 @@ def test_one_core_runs_the_calls_in_turn(monkeypatch, env, cores):
     results = concurrently(*(lambda k=k: order.append((k, threading.current_thread().name)) or k for k in range(3)))
     assert results == [0, 1, 2] and [k for k, _ in order] == [0, 1, 2]
     assert {name for _, name in order} == {threading.main_thread().name}
+
+
+def test_a_step_started_beside_runs_while_the_caller_works_and_hands_back_its_failure(monkeypatch):
+    monkeypatch.delenv("CM_MITSUBA_THREADS", raising=False)
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
+    meet = threading.Barrier(2, timeout=20)
+    started = Beside(lambda: meet.wait() is not None and threading.current_thread().name)
+    meet.wait()                                   # the caller's own work, while the step runs
+    assert started.result() == "cm-mitsuba-step"
+    failing = Beside(lambda: 1 / 0)
+    failing.settle()                              # waits, raises nothing
+    with pytest.raises(ZeroDivisionError):
+        failing.result()
+
+
+def test_on_one_core_a_step_beside_runs_only_when_its_result_is_asked_for(monkeypatch):
+    monkeypatch.setenv("CM_MITSUBA_THREADS", "1")
+    ran = []
+    step = Beside(lambda: ran.append(threading.current_thread().name) or 7)
+    step.settle()                                 # a caller that fails first never starts it
+    assert ran == []
+    assert step.result() == 7 and step.result() == 7 and ran == [threading.main_thread().name]

@@ -216,7 +216,7 @@ class SDFGrid:
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, faces: np.ndarray, resolution: int | Sequence[int],
                   bbox: tuple[Sequence[float], Sequence[float]] | None = None, margin: float = 0.1,
-                  band: float = 4.0) -> SDFGrid:
+                  band: float = 4.0, distance: MeshDistance | None = None) -> SDFGrid:
         """Signed distances (negative inside) of a triangle mesh: exact distances, the sign from the
         fast winding number (:class:`MeshDistance`).
 
@@ -227,7 +227,8 @@ class SDFGrid:
         Distances are exact within ``band`` voxels of the surface. Farther nodes
         take a coarse grid's trilinear estimate shrunk toward zero by its worst
         error, so they never overstate the distance (sphere tracing stays safe)
-        and keep their sign; this cuts the libigl queries by about 10x.
+        and keep their sign; this cuts the libigl queries by about 10x. ``distance``: this mesh's
+        :class:`MeshDistance` (winding sign), where the caller keeps one for other queries too.
         """
         v = np.array(vertices, dtype=np.float64)
         f = np.array(faces)
@@ -248,7 +249,8 @@ class SDFGrid:
         grid = cls(np.zeros(_resolution(resolution)[::-1], np.float32), lo, hi)
         res = grid.resolution
         axes = [grid.bbox_min[a] + grid.voxel_size[a] * np.arange(res[a]) for a in range(3)]
-        values = narrow_band_distance(v, f.astype(np.int64), axes, grid.voxel_size, band * float(grid.voxel_size.max()))
+        values = narrow_band_distance(v, f.astype(np.int64), axes, grid.voxel_size, band * float(grid.voxel_size.max()),
+                                      distance=distance)
         # (x, y, z) "ij" order -> storage (z, y, x)
         return cls(values.transpose(2, 1, 0).astype(np.float32), grid.bbox_min, grid.bbox_max)
 
@@ -299,7 +301,8 @@ class SDFGrid:
 
 
 def narrow_band_distance(v: np.ndarray, f: np.ndarray, axes: Sequence[np.ndarray], spacing, band: float,
-                         coarse: int = 4, sign: str = "winding", conservative: bool = True) -> np.ndarray:
+                         coarse: int = 4, sign: str = "winding", conservative: bool = True,
+                         distance: MeshDistance | None = None) -> np.ndarray:
     """Signed distances (negative inside) of a mesh at the lattice ``axes`` (three node-coordinate
     arrays, ``spacing`` apart: a number or one per axis), shape (len x, len y, len z): exact within
     ``band`` of the surface.
@@ -309,7 +312,9 @@ def narrow_band_distance(v: np.ndarray, f: np.ndarray, axes: Sequence[np.ndarray
     cell's diagonal, the field being 1-Lipschitz) are evaluated exactly, which cuts the libigl
     queries by about 10x. Beyond, the estimate is kept, shrunk toward zero by that error when
     ``conservative`` (it never overstates the distance: sphere tracing stays safe).
-    ``sign``: ``"winding"`` (fast winding number, robust to small defects) or ``"pseudonormal"``.
+    ``sign``: ``"winding"`` (fast winding number, robust to small defects) or ``"pseudonormal"``;
+    ``distance``: the mesh's :class:`MeshDistance` with that sign, if the caller has it (its trees
+    cost 0.2-0.4 s at 100k faces).
     """
     from scipy.interpolate import RegularGridInterpolator
 
@@ -317,7 +322,10 @@ def narrow_band_distance(v: np.ndarray, f: np.ndarray, axes: Sequence[np.ndarray
     picks = [np.unique(np.r_[np.arange(0, n, coarse), n - 1]) for n in res]
     coarse_axes = [np.asarray(axes[a])[picks[a]] for a in range(3)]
     cpts = np.stack(np.meshgrid(*coarse_axes, indexing="ij"), -1).reshape(-1, 3)
-    distance = MeshDistance(v, f, sign)
+    if distance is None:
+        distance = MeshDistance(v, f, sign)
+    elif distance.sign != sign:
+        raise ValueError(f"narrow_band_distance: distance has sign {distance.sign!r}, asked for {sign!r}")
     cvals = distance(cpts).reshape([len(p) for p in picks])
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     estimate = RegularGridInterpolator(coarse_axes, cvals)(pts)

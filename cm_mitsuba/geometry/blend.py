@@ -25,19 +25,20 @@ import mitsuba as mi
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from ..mesh.checks import MeshDefectError, self_intersecting_face_pairs
+from ..mesh.checks import MeshDefectError, self_intersecting_face_pairs, weld
 from ..config import GeometryConfig
 from ..spec import Operation
-from .boolean import ORIGINAL, BooleanMergeError, BooleanResult, boolean_merge, new_defects, refine_mesh, validate_operand
+from .boolean import (ORIGINAL, BooleanMergeError, BooleanResult, boolean_merge, new_defects, original_self_intersections,
+                      refine_mesh, validate_operand)
 from ..render.cameras import View, rig
 from ..errors import InvalidResult, ctrl_c_stops
-from ..parallel import concurrently
+from ..parallel import Beside, concurrently
 from ..mesh.core import Surface, barycentric, checked_arrays, isin, position_ids, unit_rows, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .metrics import angles_between
 from ..render.passes import render_mesh_passes
-from ..mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges
+from ..mesh.remesh import BandRemesher, edge_lengths, project_to_sdf, unique_edges
 from ..fields.sdfgrid import MeshDistance, SDFGrid
 from ..plugins.sdf_normal import integrator_dict, outputs as sdf_outputs
 
@@ -391,9 +392,12 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
     """
     nodes = np.array(grid.node_positions().numpy(), np.float64).T
     # Only nodes near the band can move its level set; the rest stay at 0, which also keeps
-    # both distance queries short.
+    # both distance queries short. Nodes farther than the reach from every free vertex's cell
+    # are not queried at all (a far node's bounded query costs more than a near one's).
     reach = ramp + 3.0 * float(grid.voxel_size.max())
-    d_free = cKDTree(free_points).query(nodes, distance_upper_bound=reach, workers=-1)[0]
+    d_free = np.full(len(nodes), np.inf)
+    candidate = _nodes_near(grid, free_points, reach)
+    d_free[candidate] = cKDTree(free_points).query(nodes[candidate], distance_upper_bound=reach, workers=-1)[0]
     weight = np.zeros(len(nodes))
     near = np.isfinite(d_free)
     if len(frozen_points) and near.any():
@@ -405,6 +409,20 @@ def node_weights(grid: SDFGrid, free_points: np.ndarray, frozen_points: np.ndarr
         d_frozen = np.full(int(near.sum()), np.inf)
     weight[near] = freedom(d_free[near], d_frozen, ramp)
     return weight
+
+
+def _nodes_near(grid: SDFGrid, points: np.ndarray, reach: float) -> np.ndarray:
+    """(nodes,) bool in storage order: a superset of the nodes within ``reach`` of some point (a node is
+    within a cell's diagonal of the corner of each point's cell; points outside the box count at
+    its nearest cell, which is nearer every node)."""
+    res = np.asarray(grid.resolution)
+    vs = np.asarray(grid.voxel_size, np.float64)
+    mark = np.ones(res[::-1], bool)                      # storage order (z, y, x); False: a point's cell
+    if len(points):
+        cell = np.clip(np.floor((points - grid.bbox_min) / vs), 0, res - 1).astype(np.int64)
+        mark[cell[:, 2], cell[:, 1], cell[:, 0]] = False
+    away = ndimage.distance_transform_edt(mark, sampling=vs[::-1])
+    return (away <= reach + 1.5 * float(np.linalg.norm(vs))).ravel()      # 1.5: float32 node positions
 
 
 # --------------------------------------------------------------- the binding
@@ -428,15 +446,17 @@ class BandReference:
 
 
 def bind_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: SDFGrid | MeshBlendField,
-              target_edge: float, iterations: int, reference: BandReference | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              target_edge: float, iterations: int, reference: BandReference | None = None,
+              remesher: BandRemesher | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Remesh the free band toward ``target_edge`` with its vertices projected onto the field's zero
     set (a grid or a :class:`MeshBlendField`); with a :class:`BandReference`, then :func:`follow`
     M_e where that brings the band closer to its normals and :func:`settle` it where the reference
-    keeps the Boolean's shape."""
+    keeps the Boolean's shape. ``remesher``: this band's :class:`~cm_mitsuba.mesh.remesh.BandRemesher`,
+    shared by the fields it is bound to (ignored if it is another band's)."""
     sdf, grad = numpy_field(field) if isinstance(field, SDFGrid) else (field.sdf, field.grad)
-    result = remesh_band(vertices, faces, free, target_edge, iterations=iterations,
-                         project=lambda p: project_to_sdf(p, sdf, grad, steps=4))
+    if remesher is None or not remesher.serves(vertices, faces, free, target_edge):
+        remesher = BandRemesher(vertices, faces, free, target_edge)
+    result = remesher.remeshed(iterations, project=lambda p: project_to_sdf(p, sdf, grad, steps=4))
     v = result.vertices
     if reference is not None:
         boolean, surface, normals, seam = reference.boolean, reference.reference, reference.normals, reference.seam
@@ -553,7 +573,8 @@ def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: S
 
 def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, field: SDFGrid | MeshBlendField,
                     target_edge: float, iterations: int, rounds: int = 4,
-                    reference: BandReference | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+                    reference: BandReference | None = None, remesher: BandRemesher | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """:func:`bind_band`, then where the bound band is still folded or crosses itself (a part
     thinner than the grid resolves, a crease the level set rounds off), the Boolean's vertices
     around it are frozen and the band is bound again, in a neighbourhood that grows each round.
@@ -561,7 +582,7 @@ def bind_valid_band(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, f
     Returns ``(vertices, faces, free mask, vertices frozen here)``. Frozen surface is the
     Boolean's, which is valid, so the band gives up fidelity locally instead of validity.
     """
-    v, f, band = bind_band(vertices, faces, free, field, target_edge, iterations, reference)
+    v, f, band = bind_band(vertices, faces, free, field, target_edge, iterations, reference, remesher)
     initial, free = free, free.copy()
     radius, frozen = 3.0 * target_edge, 0
     for _ in range(rounds):
@@ -710,13 +731,24 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
         raise ValueError("blend_geometry: the optimisation region M_t^opt is empty; increase eps1")
     target_edge = cfg.target_edge or band_edge_length(vt, ft, regions, ve, fe)
 
-    grid, box, node_free = _band_grid((vt, ft), (ve, fe), free, regions, target_edge, cfg)
-    # mask^opt is M_t^opt's (the paper's), the frozen coincident faces included: Γ's boundary is then
-    # M_t^opt's edge, where M_e has rejoined M_o. Cut at the frozen faces, it sat on the fillet's
-    # foot, where n_e and n_t differ, and n_p bent the fillet back toward the Boolean's crease: the
-    # optimisation then moved away from M_e and lost to its own warm start (finding 27).
-    targets = _supervision((vt, ft), (ve, fe), opt, opt[ft].all(axis=1), regions, cfg)
-    binder = _Binder(boolean, (ve, fe), free, regions, grid, box, targets, target_edge, cfg, start)
+    # The band's first remeshing pass is the same whatever field it is bound to: made once, beside
+    # the grids and the supervision renders (which leave part of the second core idle)
+    remesher = BandRemesher(vt, ft, free, target_edge)
+    first_pass = Beside(remesher.prepare) if cfg.remesh_iterations else None
+    try:
+        grid, box, node_free, surfaces = _band_grid((vt, ft), (ve, fe), free, regions, target_edge, cfg)
+        # mask^opt is M_t^opt's (the paper's), the frozen coincident faces included: Γ's boundary is then
+        # M_t^opt's edge, where M_e has rejoined M_o. Cut at the frozen faces, it sat on the fillet's
+        # foot, where n_e and n_t differ, and n_p bent the fillet back toward the Boolean's crease: the
+        # optimisation then moved away from M_e and lost to its own warm start (finding 27).
+        targets = _supervision((vt, ft), (ve, fe), opt, opt[ft].all(axis=1), regions, cfg)
+    finally:
+        if first_pass is not None:
+            first_pass.settle()    # before the loop, which keeps both cores busy
+    if first_pass is not None:
+        first_pass.result()
+    binder = _Binder(boolean, (ve, fe), free, regions, grid, box, targets, target_edge, cfg, start, surfaces,
+                     remesher)
     timings = {"setup": time.perf_counter() - start}
     loop_start = time.perf_counter()
     best_values, losses, interrupted = _optimise(grid, node_free, targets, regions, cfg)
@@ -799,14 +831,14 @@ class _Binder:
     """Binds the Boolean's band to a field: the optimised grid's, or the warm start's."""
 
     def __init__(self, boolean: BooleanResult, reference, free, regions, grid: SDFGrid, box, targets,
-                 target_edge: float, cfg: GeometryConfig, start: float):
+                 target_edge: float, cfg: GeometryConfig, start: float, surfaces: tuple[Surface, Surface],
+                 remesher: BandRemesher):
         self.boolean, self.reference, self.free, self.regions = boolean, reference, free, regions
         self.grid, self.box, self.targets, self.target_edge = grid, box, targets, target_edge
-        self.cfg, self.start = cfg, start
+        self.cfg, self.start, self.remesher = cfg, start, remesher
         self.initial = grid.to_numpy()
         seam = (boolean.seam_points, 0.3 * regions.eps1, 0.6 * regions.eps1)
-        self.surfaces = BandReference(Surface(boolean.vertices, boolean.faces), Surface(*reference),
-                                      vertex_normals(*reference), seam,
+        self.surfaces = BandReference(*surfaces, vertex_normals(*reference), seam,
                                       cfg.falloff * regions.eps1 if cfg.follow else None) if cfg.settle else None
 
     def bound(self, values: np.ndarray, run: list[float], stopped: bool, spent: dict,
@@ -815,7 +847,8 @@ class _Binder:
         field_ = SDFGrid(values, self.grid.bbox_min, self.grid.bbox_max)
         t0 = time.perf_counter()
         v_out, f_out, band, frozen = bind_valid_band(vt, ft, self.free, exact or field_, self.target_edge,
-                                                     cfg.remesh_iterations, rounds, reference=self.surfaces)
+                                                     cfg.remesh_iterations, rounds, reference=self.surfaces,
+                                                     remesher=self.remesher)
         result = BlendResult(v_out, f_out, band, self.regions, field_, self.targets, self.free, run, len(run),
                              time.perf_counter() - self.start, stopped, {**spent, "bind": time.perf_counter() - t0})
         result.refrozen, result.bound_to = frozen, "mesh" if exact else "grid"
@@ -840,8 +873,9 @@ class _Binder:
 
 
 def _band_grid(boolean_mesh, reference_mesh, free: np.ndarray, regions: IntersectionRegions, target_edge: float,
-               cfg: GeometryConfig) -> tuple[SDFGrid, tuple[np.ndarray, np.ndarray], mi.Float]:
-    """The local SDF grid around M_t^in, its box and each node's freedom (:func:`node_weights`).
+               cfg: GeometryConfig) -> tuple[SDFGrid, tuple[np.ndarray, np.ndarray], mi.Float, tuple[Surface, Surface]]:
+    """The local SDF grid around M_t^in, its box, each node's freedom (:func:`node_weights`) and
+    the two meshes' surfaces (their trees, built once for the grid and the binding).
     With ``warm_start`` the grid starts as M_t's field outside and M_e's inside, blended along
     the same fade: the normal loss then refines a nearby surface instead of integrating the whole
     offset from normals alone."""
@@ -849,13 +883,15 @@ def _band_grid(boolean_mesh, reference_mesh, free: np.ndarray, regions: Intersec
     tin_points = vt[regions.t_in | free]
     extent = float(np.max(tin_points.max(0) - tin_points.min(0)))
     lo, hi = band_box(tin_points, 0.06 * extent + 3 * target_edge)
-    grid = SDFGrid.from_mesh(vt, ft, cfg.grid_resolution, bbox=(lo, hi))
+    surface_t = MeshDistance(vt, ft)
+    grid = SDFGrid.from_mesh(vt, ft, cfg.grid_resolution, bbox=(lo, hi), distance=surface_t)
     weight = node_weights(grid, vt[free], vt[~free], cfg.falloff * regions.eps1)
+    surface_e = MeshDistance(ve, fe) if cfg.warm_start else Surface(ve, fe)
     if cfg.warm_start:
-        reference_grid = SDFGrid.from_mesh(ve, fe, cfg.grid_resolution, bbox=(lo, hi))
+        reference_grid = SDFGrid.from_mesh(ve, fe, cfg.grid_resolution, bbox=(lo, hi), distance=surface_e)
         w = weight.reshape(grid.shape)  # node_positions() is in storage order
         grid.values = mi.TensorXf(((1 - w) * grid.to_numpy() + w * reference_grid.to_numpy()).astype(np.float32))
-    return grid, (lo, hi), mi.Float(weight.astype(np.float32))
+    return grid, (lo, hi), mi.Float(weight.astype(np.float32)), (surface_t, surface_e)
 
 
 def _supervision(boolean_mesh, reference_mesh, free: np.ndarray, free_faces: np.ndarray,
@@ -1005,22 +1041,28 @@ def _checked_boolean(original: tuple[np.ndarray, np.ndarray], region, operation:
     """The Boolean of M_o and the region refined to M_o's resolution near M_o, or
     :class:`~cm_mitsuba.errors.InvalidResult` when it is not a valid solid."""
     v_o, f_o = original
-    edge = float(np.median(edge_lengths(v_o, f_o)))
-    parts = region if operation.two_parts else (region,)
-    if check_region:
-        # Midpoint splits cannot make a surface cross itself: the unrefined parts are tested for
-        # self-intersections, not their refined copies (seconds on a 100k-face original).
-        for name, part in zip(("cut", "new") if operation.two_parts else ("region",), parts):
-            validate_operand(part, name)
-    # M_o's resolution is needed where the band will be and a margin around it (coarse faces
-    # right next to the band leave the remesher slivers that cross), not on the whole part
-    diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0)))
-    reach = REFINE_MARGIN * ((config or GeometryConfig()).eps0 or EPS0_FRACTION * diag)
-    surface_o = Surface(v_o, f_o)
-    near = lambda p: surface_o.distance(p) < reach  # noqa: E731
-    refined = tuple(refine_mesh(*part, max_edge=edge, where=near) for part in parts)
-    boolean = boolean_merge((v_o, f_o), refined if operation.two_parts else refined[0], operation,
-                            check_region_self_intersections=False)
+    # M_o's own self-intersections (1 s at 100k faces) are looked for beside all that follows
+    original_pairs = original_self_intersections(*weld(v_o, f_o)[:2])
+    try:
+        edge = float(np.median(edge_lengths(v_o, f_o)))
+        parts = region if operation.two_parts else (region,)
+        if check_region:
+            # Midpoint splits cannot make a surface cross itself: the unrefined parts are tested for
+            # self-intersections, not their refined copies (seconds on a 100k-face original).
+            for name, part in zip(("cut", "new") if operation.two_parts else ("region",), parts):
+                validate_operand(part, name)
+        # M_o's resolution is needed where the band will be and a margin around it (coarse faces
+        # right next to the band leave the remesher slivers that cross), not on the whole part
+        diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0)))
+        reach = REFINE_MARGIN * ((config or GeometryConfig()).eps0 or EPS0_FRACTION * diag)
+        surface_o = Surface(v_o, f_o)
+        near = lambda p: surface_o.distance(p) < reach  # noqa: E731
+        refined = tuple(refine_mesh(*part, max_edge=edge, where=near) for part in parts)
+        boolean = boolean_merge((v_o, f_o), refined if operation.two_parts else refined[0], operation,
+                                check_region_self_intersections=False, original_pairs=original_pairs)
+    finally:
+        if original_pairs is not None:
+            original_pairs.settle()
     # With the region checked for self-intersections, the Boolean of two clean solids has none
     # (manifold3d guarantees it); the other checks are cheap.
     boolean_defects = new_defects(boolean.vertices, boolean.faces, v_o, f_o,

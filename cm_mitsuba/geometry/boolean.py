@@ -33,12 +33,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import BadInput, CMError
-from ..parallel import concurrently
+from ..parallel import Beside
 from ..spec import Operation
 from ..mesh.checks import (MeshDefectError, as_mesh_arrays, box_pairs, describe_where, directed_edges,
                            edge_keys, edge_report, mesh_defects, self_intersecting_face_pairs, triangles_intersect,
                            weld)
-from ..mesh.core import isin, position_ids, signed_volume, unique_rows, unit_rows, verbatim_faces, vertex_normals
+from ..mesh.core import (isin, position_ids, signed_volume, unique_rows, unit_rows, verbatim_faces, vertex_normals,
+                         winding_numbers)
 
 __all__ = [
     "ORIGINAL", "REGION", "CUT", "CREATED",
@@ -87,8 +88,8 @@ def new_defects(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.n
     if not np.isfinite(v).all():
         return [f"non-finite coordinates in {int((~np.isfinite(v).all(axis=1)).sum())} vertices"]
     v_o, f_o = np.asarray(original_vertices, np.float64), np.asarray(original_faces, np.int64)
-    kept = verbatim_faces(v, f, v_o, f_o)[0] >= 0
     id_t, id_o = position_ids(v, v_o)
+    kept = verbatim_faces(v, f, v_o, f_o, ids=[id_t, id_o])[0] >= 0
     he = directed_edges(f)
     n = int(max(id_t.max(initial=0), id_o.max(initial=0))) + 1
     key = edge_keys(id_t[he], n)
@@ -201,7 +202,7 @@ def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     if len(ids) > 1:
         probe = v[oriented[np.unique(piece, return_index=True)[1], 0]]
         for k, p in enumerate(ids):
-            w = igl.winding_number(v, oriented[piece != p], probe[k:k + 1])[0]
+            w = winding_numbers(v, oriented[piece != p], probe[k:k + 1])[0]
             if int(round(w)) % 2 == 1:
                 oriented[piece == p] = oriented[piece == p][:, ::-1]
     same = np.zeros(len(f), bool)   # bfs_orient may also rotate a face's corners: that keeps its winding
@@ -253,11 +254,15 @@ PROXY_DEPTH = 1e-5
 WORK_RADIUS = 0.1
 
 
-def _distance_to(points: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """(N,) distance from each point to the nearest of several triangle meshes' surfaces."""
+def _distance_to(points: np.ndarray, meshes: list[tuple[np.ndarray, np.ndarray]], reach: float = np.inf
+                 ) -> np.ndarray:
+    """(N,) distance from each point to the nearest of several triangle meshes' surfaces; inf where it
+    exceeds ``reach`` (points that far from a mesh's bounding box are not measured against it)."""
     d = np.full(len(points), np.inf)
     for v, f in meshes:
-        d = np.minimum(d, np.sqrt(igl.point_mesh_squared_distance(points, v, f)[0]))
+        sel = np.flatnonzero(np.all((points >= v.min(0) - reach) & (points <= v.max(0) + reach), axis=1))
+        if len(sel):
+            d[sel] = np.minimum(d[sel], np.sqrt(igl.point_mesh_squared_distance(points[sel], v, f)[0]))
     return d
 
 
@@ -344,9 +349,11 @@ def original_defects(vertices: np.ndarray, faces: np.ndarray, operands: list[tup
         return fatal, [], [], None
     errors, notes, far_holes = [], [], []
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
-    dist = _distance_to(v, operands)
     tri = v[f]
     longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    # Only vertices within the work radius of a face near the edit are judged by their distance;
+    # those farther than that plus two edges are not near (they could not be even a hole's nearest)
+    dist = _distance_to(v, operands, work_radius + 2.0 * float(longest.max(initial=0.0)))
     face_near = dist[f].min(axis=1) - longest < work_radius
     vertex_near = np.zeros(len(v), bool)
     vertex_near[f[face_near].ravel()] = True
@@ -530,7 +537,7 @@ def _far_kept(v_o: np.ndarray, f_o: np.ndarray, near: np.ndarray, removers: list
     probe = v_o[f_o[far[first]]].mean(axis=1)
     outside = np.ones(n_pieces, bool)
     for v, f in removers:
-        outside &= igl.winding_number(v, f, probe) < 0.5
+        outside &= winding_numbers(v, f, probe) < 0.5
     kept[far] = outside[piece]
     return kept
 
@@ -638,7 +645,8 @@ def _source_bits(faces: np.ndarray, face_source: np.ndarray, n: int) -> np.ndarr
 def boolean_merge(original, region, operation: Operation | str = Operation.INSERT, *,
                   check_self_intersections: bool = True,
                   check_region_self_intersections: bool | None = None,
-                  work_radius: float | None = None) -> BooleanResult:
+                  work_radius: float | None = None,
+                  original_pairs: Beside | None = None) -> BooleanResult:
     """The merged mesh M_t of the original M_o and an edited region, with V_in and provenance.
 
     ========================= ================================================
@@ -665,6 +673,10 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
     work_radius               how close to an operand's surface a defect of M_o
                               blocks the edit; default ``WORK_RADIUS`` (0.1) x
                               M_o's diagonal
+    original_pairs            :func:`self_intersecting_face_pairs` of ``weld(original)``
+                              already being looked for (:class:`~cm_mitsuba.parallel.Beside`)
+                              by a caller that started it before its own work on the
+                              inputs; by default the search starts here
     ========================= ================================================
 
     Preservation does not rest on the Boolean library: the library is given a proxy of
@@ -679,20 +691,23 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
         else check_region_self_intersections
     raw_v, raw_f = as_mesh_arrays(original, "original")
     v_o, f_o, kept_o = weld(raw_v, raw_f)
-    operands, notes = _operands(region, operation, check_region)
-    surfaces = [(v, f) for v, f, _ in operands.values()]
-
-    diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0))) if len(v_o) else 0.0
-    radius = WORK_RADIUS * diag if work_radius is None else float(work_radius)
-    errors, found, far_holes, near_edit = original_defects(v_o, f_o, surfaces, radius)
-    if errors:
-        raise MeshDefectError("original cannot enter a Boolean: " + "; ".join(errors))
-    # The Boolean needs only M_o's holes: its self-intersections (1.5 s of a 100k-face mesh) are
-    # looked for beside it and judged after it, and where they are near the edit they are named
-    # even when they made the Boolean fail.
-    pairs, (merged, failure) = concurrently(
-        lambda: self_intersecting_face_pairs(v_o, f_o) if check_self_intersections else np.zeros((0, 2), np.int64),
-        lambda: _caught(lambda: _merged(v_o, f_o, kept_o, operands, operation, far_holes, diag)))
+    # The Boolean needs only M_o's holes: its self-intersections (1 s of a 100k-face mesh) are
+    # looked for beside everything else it does and judged after it, and where they are near the
+    # edit they are named even when they made the Boolean fail. (Not on NaNs: those are an error.)
+    search = (original_pairs or original_self_intersections(v_o, f_o)) if check_self_intersections else None
+    try:
+        operands, notes = _operands(region, operation, check_region)
+        surfaces = [(v, f) for v, f, _ in operands.values()]
+        diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0))) if len(v_o) else 0.0
+        radius = WORK_RADIUS * diag if work_radius is None else float(work_radius)
+        errors, found, far_holes, near_edit = original_defects(v_o, f_o, surfaces, radius)
+        if errors:
+            raise MeshDefectError("original cannot enter a Boolean: " + "; ".join(errors))
+        merged, failure = _caught(lambda: _merged(v_o, f_o, kept_o, operands, operation, far_holes, diag))
+        pairs = search.result() if search is not None else np.zeros((0, 2), np.int64)
+    finally:
+        if search is not None:
+            search.settle()
     errors, more = _intersections_judged(pairs, v_o[f_o], near_edit, radius)
     if errors:
         raise MeshDefectError("original cannot enter a Boolean: " + "; ".join(errors))
@@ -701,6 +716,14 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
     vertices, faces, face_source, vertex_source, source_index, seam = merged
     return BooleanResult(vertices, faces, face_source, vertex_source, source_index, seam, operation,
                          tuple(notes + found + more))
+
+
+def original_self_intersections(welded_vertices: np.ndarray, welded_faces: np.ndarray) -> Beside | None:
+    """M_o's self-intersecting face pairs (of ``weld(original)``), looked for beside the caller's own
+    work, for :func:`boolean_merge`'s ``original_pairs``; None on NaNs (an error anyway)."""
+    if not len(welded_faces) or not np.isfinite(welded_vertices).all():
+        return None
+    return Beside(lambda: self_intersecting_face_pairs(welded_vertices, welded_faces))
 
 
 def _caught(call):

@@ -188,6 +188,27 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
 
 
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N,) generalised winding number of a triangle mesh at each of a few ``points``: the sum of its
+    triangles' signed solid angles over 4π (Van Oosterom & Strackee), ~1 inside a closed outward
+    mesh, ~0 outside.
+
+    The exact sum, as ``igl.winding_number`` makes it, for the handful of probe points of a
+    Boolean's pieces: libigl spends ~0.5 s on a 100k-face mesh whatever the number of points,
+    this ~10 ms per point. For many points, use libigl's fast (hierarchical) winding number.
+    """
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    out = np.zeros(len(points))
+    for k, p in enumerate(np.asarray(points, np.float64).reshape(-1, 3)):
+        a, b, c = tri[:, 0] - p, tri[:, 1] - p, tri[:, 2] - p
+        la, lb, lc = (np.sqrt(np.einsum("ij,ij->i", x, x)) for x in (a, b, c))
+        det = np.einsum("ij,ij->i", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+               + np.einsum("ij,ij->i", c, a) * lb)
+        out[k] = np.arctan2(det, den).sum() / (2.0 * np.pi)
+    return out
+
+
 def within(points: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
     """(N,) bool: the points closer than ``radius`` to some centre. The KD-tree search stops at
     ``radius``, so points far from every centre cost little (most of a large mesh, seen
@@ -279,7 +300,8 @@ def position_ids(*vertex_arrays: np.ndarray) -> list[np.ndarray]:
 
 
 def verbatim_faces(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.ndarray,
-                   original_faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   original_faces: np.ndarray, ids: list[np.ndarray] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Which faces of a mesh are exact copies of faces of an original: ``(match (F,), corner_map (F,3))``.
 
     A face matches when its three corner positions equal, bit for bit, the corners of an
@@ -287,11 +309,12 @@ def verbatim_faces(vertices: np.ndarray, faces: np.ndarray, original_vertices: n
     the first of duplicate original faces wins). Corner k of face i is corner
     ``corner_map[i, k]`` of the original face. Positions are compared, not indices, so
     vertex splits (UV seams) and re-indexing do not matter; a flipped face or a vertex
-    moved by one ulp does not match.
+    moved by one ulp does not match. ``ids``: ``position_ids(vertices, original_vertices)``, where
+    the caller has them already.
     """
     v_t, f_t = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
     v_o, f_o = np.asarray(original_vertices, np.float64), np.asarray(original_faces, np.int64)
-    id_t, id_o = position_ids(v_t, v_o)
+    id_t, id_o = position_ids(v_t, v_o) if ids is None else ids
     key_t, rot_t = _canonical_rotation(id_t[f_t])
     key_o, rot_o = _canonical_rotation(id_o[f_o])
     _, key_id = unique_rows(np.vstack([key_o, key_t]), return_inverse=True)

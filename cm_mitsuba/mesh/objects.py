@@ -2,14 +2,14 @@
 
 Every function returns a :class:`TexturedMesh` whose geometry is closed, manifold and
 oriented outward (positive volume), with float64 vertices and int64 faces.  Only numpy and
-trimesh are used, so the module imports fast and needs no Mitsuba variant.
+trimesh are used, so the module needs no Mitsuba variant; trimesh (0.4 s, networkx and all) is
+imported by the two functions that use it, not by every command that imports this module.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
 
 from .core import unique_rows
 
@@ -113,6 +113,8 @@ def _outward(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 def sphere(subdivisions: int = 3, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> TexturedMesh:
     """An icosphere (20 * 4**subdivisions faces)."""
+    import trimesh
+
     m = trimesh.creation.icosphere(subdivisions=int(subdivisions), radius=float(radius))
     v = np.asarray(m.vertices, np.float64) + np.asarray(center, np.float64)
     return TexturedMesh(v, _outward(v, np.asarray(m.faces, np.int64)))
@@ -120,6 +122,8 @@ def sphere(subdivisions: int = 3, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -
 
 def capsule(radius: float = 0.5, height: float = 1.0, sections: int = 32) -> TexturedMesh:
     """A capsule along z: a cylinder of ``height`` between hemispheres of ``radius``."""
+    import trimesh
+
     m = trimesh.creation.capsule(height=float(height), radius=float(radius), count=[int(sections), int(sections)])
     m.merge_vertices()
     v = np.asarray(m.vertices, np.float64)

@@ -26,6 +26,8 @@ each edge that was long when the iteration began at most once; edges it creates 
 """
 from __future__ import annotations
 
+import copy
+import threading
 from dataclasses import dataclass
 from typing import Callable
 
@@ -34,7 +36,7 @@ import numpy as np
 from .checks import manifold_vertices
 from .core import isin, unit_rows
 
-__all__ = ["RemeshResult", "remesh_band", "project_to_sdf", "unique_edges", "edge_lengths", "valences",
+__all__ = ["BandRemesher", "RemeshResult", "remesh_band", "project_to_sdf", "unique_edges", "edge_lengths", "valences",
            ]
 
 # A collapse or flip may turn a face's normal by at most ~72 degrees (cos 0.3): more is a fold in making.
@@ -195,6 +197,20 @@ class _Band:
         self.outer_area = np.bincount(outer_faces.ravel(), np.repeat(twice_area / 6, 3), n)
         self.outer_keys = _edges(outer_faces).key
         self.on_boundary = on_boundary
+
+    def copy(self) -> "_Band":
+        """A band that goes on from this one's state (the fixed outer ring's arrays shared)."""
+        other = copy.copy(self)
+        other.P, other.F, other.free, other.alive = self.P.copy(), self.F.copy(), self.free.copy(), self.alive.copy()
+        other.rng = copy.deepcopy(self.rng)
+        return other
+
+    def iteration_before_projection(self) -> tuple[int, int, int]:
+        """One remeshing iteration up to its projection: (splits, collapses, flips)."""
+        counts = (self.split_long(4 / 3 * self.target), self.collapse_short(4 / 5 * self.target, 4 / 3 * self.target),
+                  self.flip_to_valence())
+        self.relax()
+        return counts
 
     def _grow(self, a: np.ndarray) -> np.ndarray:
         return np.r_[a, np.zeros(len(self.P) - len(a), a.dtype)]
@@ -449,7 +465,14 @@ def _spread_min(m: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _check_inputs(vertices, faces, free_vertex_mask, target_length, iterations, project, feature_tol):
+def _check_run(iterations, project) -> None:
+    if not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        raise ValueError(f"remesh_band: iterations must be an integer >= 0, got {iterations!r}")
+    if project is not None and not callable(project):
+        raise TypeError("remesh_band: project must be a callable points (N,3) -> points (N,3), or None")
+
+
+def _check_inputs(vertices, faces, free_vertex_mask, target_length, feature_tol):
     v = np.asarray(vertices)
     f = np.asarray(faces)
     if v.ndim != 2 or v.shape[1] != 3 or not np.issubdtype(v.dtype, np.number):
@@ -468,10 +491,6 @@ def _check_inputs(vertices, faces, free_vertex_mask, target_length, iterations, 
         raise TypeError(f"remesh_band: free_vertex_mask must be a bool array, got {mask.dtype}")
     if not (np.isscalar(target_length) and np.isfinite(target_length) and target_length > 0):
         raise ValueError(f"remesh_band: target_length must be a finite number > 0, got {target_length!r}")
-    if not isinstance(iterations, (int, np.integer)) or iterations < 0:
-        raise ValueError(f"remesh_band: iterations must be an integer >= 0, got {iterations!r}")
-    if project is not None and not callable(project):
-        raise TypeError("remesh_band: project must be a callable points (N,3) -> points (N,3), or None")
     if feature_tol is not None and not 0 < feature_tol < 180:
         raise ValueError(f"remesh_band: feature_tol is a dihedral angle in degrees, in (0, 180); "
                          f"got {feature_tol!r}")
@@ -506,60 +525,110 @@ def remesh_band(vertices: np.ndarray, faces: np.ndarray, free_vertex_mask: np.nd
          - optional dihedral angle in degrees: edges sharper than this are never flipped, their vertices
            never collapsed or relaxed (keeps creases when nothing projects). ``None`` (default): no features.
 
-    Returns a :class:`RemeshResult`. Raises ValueError / TypeError on malformed input.
+    Returns a :class:`RemeshResult`. Raises ValueError / TypeError on malformed input. One band
+    remeshed toward several fields (``project``) is :class:`BandRemesher`'s work.
     """
-    v_in, f, mask = _check_inputs(vertices, faces, free_vertex_mask, target_length, iterations, project,
-                                  feature_tol)
-    n = len(v_in)
-    free = mask & (np.bincount(f.ravel(), minlength=n) > 0)
-    # Only the band's faces and the ring of faces around them are read, never the whole mesh: every face of a
-    # band vertex (a vertex of a face with a free vertex) is in ``near``.
-    band_vertex = np.zeros(n, bool)
-    band_vertex[f[free[f].any(1)].ravel()] = True
-    near = f[band_vertex[f].any(1)]
-    e = _edges(near)
-    on_boundary = np.zeros(n, bool)
-    on_boundary[e.lo[e.count == 1]] = on_boundary[e.hi[e.count == 1]] = True
-    on_boundary &= band_vertex
-    free &= ~on_boundary
-    # The band must be a manifold, consistently oriented surface around its free vertices.
-    touches = free[e.lo] | free[e.hi]
-    pair = e.he[touches & (e.count == 2)]
-    if (touches & (e.count > 2)).any() or (near.ravel()[pair[:, 0]] == near.ravel()[pair[:, 1]]).any():
-        raise ValueError("remesh_band: the mesh is non-manifold or inconsistently oriented at free vertices; "
-                         "repair it (e.g. trimesh.repair.fix_normals) or freeze those vertices")
-    if not manifold_vertices(near, n)[free].all():
-        raise ValueError("remesh_band: some free vertices are non-manifold (several face fans); freeze them")
+    _check_run(iterations, project)
+    return BandRemesher(vertices, faces, free_vertex_mask, target_length, feature_tol).remeshed(iterations, project)
 
-    in_band = free[f].any(1)
-    kept = np.flatnonzero(~in_band)
-    counts = [0, 0, 0]
-    if free.any() and iterations > 0:
-        band = _Band(v_in.astype(np.float64), f[in_band], free, near[~free[near].any(1)], on_boundary,
-                     float(target_length), feature_tol)
-        for _ in range(int(iterations)):
-            counts[0] += band.split_long(4 / 3 * target_length)
-            counts[1] += band.collapse_short(4 / 5 * target_length, 4 / 3 * target_length)
-            counts[2] += band.flip_to_valence()
-            band.relax()
-            if project is not None:
-                band.project(project)
-        P, band_faces, alive = band.P, band.F, band.alive
-    else:
-        P, band_faces, alive = v_in, f[in_band], np.ones(n, bool)
 
-    # ---- compact -------------------------------------------------------------------------------------------
-    ids = np.flatnonzero(alive)                      # input vertices first, then created ones, in order
-    new_index = np.full(len(P), -1)
-    new_index[ids] = np.arange(len(ids))
-    dtype = v_in.dtype if np.issubdtype(v_in.dtype, np.floating) else np.float64
-    out_v = P[ids].astype(dtype)
-    old_to_new = new_index[:n]
-    frozen = np.flatnonzero(~free)
-    out_v[old_to_new[frozen]] = v_in[frozen]         # bit-identical, whatever the working precision
-    out_f = new_index[np.r_[f[kept], band_faces]]
-    fdtype = np.asarray(faces).dtype
-    if np.iinfo(fdtype).max >= len(out_v):
-        out_f = out_f.astype(fdtype)
-    free_mask = np.r_[mask, np.ones(len(P) - n, bool)][ids]
-    return RemeshResult(out_v, out_f, free_mask, old_to_new, kept, *counts)
+class BandRemesher:
+    """:func:`remesh_band` of one band, for any number of projections.
+
+    The first iteration's split, collapse, flip and relaxation do not depend on ``project``: they
+    are made once (:meth:`prepare`, which another thread may run ahead of time), and each
+    :meth:`remeshed` goes on from a copy of that state, with the same tie-breaks, so its result is
+    :func:`remesh_band`'s to the last bit. Binding a band of the Boolean to two fields (the
+    optimised one and the warm start) then remeshes its fine region once, not twice (~1.5 s of a
+    26k-vertex band at 100k faces).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, free_vertex_mask: np.ndarray,
+                 target_length: float, feature_tol: float | None = None):
+        v_in, f, mask = _check_inputs(vertices, faces, free_vertex_mask, target_length, feature_tol)
+        n = len(v_in)
+        free = mask & (np.bincount(f.ravel(), minlength=n) > 0)
+        # Only the band's faces and the ring of faces around them are read, never the whole mesh: every face of a
+        # band vertex (a vertex of a face with a free vertex) is in ``near``.
+        band_vertex = np.zeros(n, bool)
+        band_vertex[f[free[f].any(1)].ravel()] = True
+        near = f[band_vertex[f].any(1)]
+        e = _edges(near)
+        on_boundary = np.zeros(n, bool)
+        on_boundary[e.lo[e.count == 1]] = on_boundary[e.hi[e.count == 1]] = True
+        on_boundary &= band_vertex
+        free &= ~on_boundary
+        # The band must be a manifold, consistently oriented surface around its free vertices.
+        touches = free[e.lo] | free[e.hi]
+        pair = e.he[touches & (e.count == 2)]
+        if (touches & (e.count > 2)).any() or (near.ravel()[pair[:, 0]] == near.ravel()[pair[:, 1]]).any():
+            raise ValueError("remesh_band: the mesh is non-manifold or inconsistently oriented at free vertices; "
+                             "repair it (e.g. trimesh.repair.fix_normals) or freeze those vertices")
+        if not manifold_vertices(near, n)[free].all():
+            raise ValueError("remesh_band: some free vertices are non-manifold (several face fans); freeze them")
+
+        in_band = free[f].any(1)
+        self.target, self.feature_tol = float(target_length), feature_tol
+        self._v_in, self._f, self._mask, self._free, self._in_band = v_in, f, mask, free, in_band
+        self._near, self._on_boundary = near, on_boundary
+        self._given = (vertices, faces)
+        self._faces_dtype = np.asarray(faces).dtype
+        self._first: tuple[_Band, list[int]] | None = None
+        self._lock = threading.Lock()
+
+    def __repr__(self) -> str:
+        return (f"BandRemesher(vertices={len(self._v_in)}, free={int(self._free.sum())}, target={self.target:.4g}, "
+                f"first pass {'made' if self._first else 'to make'})")
+
+    def serves(self, vertices: np.ndarray, faces: np.ndarray, free_vertex_mask: np.ndarray, target_length: float
+               ) -> bool:
+        """Whether this is the remesher of that band: the same arrays, mask and target."""
+        return (vertices is self._given[0] and faces is self._given[1] and float(target_length) == self.target
+                and np.array_equal(free_vertex_mask, self._mask))
+
+    def prepare(self) -> None:
+        """Make the first iteration's field-independent part (once; later calls wait for it)."""
+        with self._lock:
+            if self._first is not None or not self._free.any():
+                return
+            f, free, near = self._f, self._free, self._near
+            band = _Band(self._v_in.astype(np.float64), f[self._in_band], free, near[~free[near].any(1)],
+                         self._on_boundary, self.target, self.feature_tol)
+            self._first = (band, band.iteration_before_projection())
+
+    def remeshed(self, iterations: int = 3, project: Callable[[np.ndarray], np.ndarray] | None = None
+                 ) -> RemeshResult:
+        """The band remeshed ``iterations`` times, ``project`` applied after each."""
+        _check_run(iterations, project)
+        v_in, f, mask, free = self._v_in, self._f, self._mask, self._free
+        n = len(v_in)
+        kept = np.flatnonzero(~self._in_band)
+        counts = [0, 0, 0]
+        if free.any() and iterations > 0:
+            self.prepare()
+            first, made = self._first
+            band, counts = first.copy(), list(made)
+            for k in range(int(iterations)):
+                if k:
+                    counts = [c + done for c, done in zip(counts, band.iteration_before_projection())]
+                if project is not None:
+                    band.project(project)
+            P, band_faces, alive = band.P, band.F, band.alive
+        else:
+            P, band_faces, alive = v_in, f[self._in_band], np.ones(n, bool)
+
+        # ---- compact -------------------------------------------------------------------------------------------
+        ids = np.flatnonzero(alive)                      # input vertices first, then created ones, in order
+        new_index = np.full(len(P), -1)
+        new_index[ids] = np.arange(len(ids))
+        dtype = v_in.dtype if np.issubdtype(v_in.dtype, np.floating) else np.float64
+        out_v = P[ids].astype(dtype)
+        old_to_new = new_index[:n]
+        frozen = np.flatnonzero(~free)
+        out_v[old_to_new[frozen]] = v_in[frozen]         # bit-identical, whatever the working precision
+        out_f = new_index[np.r_[f[kept], band_faces]]
+        fdtype = self._faces_dtype
+        if np.iinfo(fdtype).max >= len(out_v):
+            out_f = out_f.astype(fdtype)
+        free_mask = np.r_[mask, np.ones(len(P) - n, bool)][ids]
+        return RemeshResult(out_v, out_f, free_mask, old_to_new, kept, *counts)

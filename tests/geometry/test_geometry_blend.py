@@ -265,9 +265,9 @@ def test_a_warm_start_whose_band_broke_is_bound_to_the_exact_field(monkeypatch):
     calls = []
     breaks = {"SDFGrid": 50, "MeshBlendField": 0}
 
-    def breaking(vertices, faces, free, field, target_edge, iterations, rounds=4, reference=None):
+    def breaking(vertices, faces, free, field, target_edge, iterations, rounds=4, **shared):
         calls.append((type(field).__name__, rounds))
-        v, f, band, frozen = honest(vertices, faces, free, field, target_edge, iterations, rounds, reference)
+        v, f, band, frozen = honest(vertices, faces, free, field, target_edge, iterations, rounds, **shared)
         return v, f, band, frozen + breaks[type(field).__name__]
 
     monkeypatch.setattr(geometry_blend, "bind_valid_band", breaking)

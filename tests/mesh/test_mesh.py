@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from cm_mitsuba.mesh.core import Surface, isin, unique_rows, within
+from cm_mitsuba.mesh.core import Surface, isin, unique_rows, winding_numbers, within
 
 
 @pytest.mark.parametrize("rows", [
@@ -65,6 +65,19 @@ def test_surface_along_a_normal_field_keeps_points_above_a_convex_edge_apart():
     assert np.allclose(np.cross(q - p, direction), 0.0, atol=1e-7)          # on each point's line
     far = surface.along(np.array([[3.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     assert np.allclose(far, [[1.0, 0.0, 0.0]])                               # misses: the closest point
+
+
+def test_winding_numbers_match_libigl_inside_outside_and_in_a_cavity():
+    """A shell with a cavity (the inner sphere wound inward): ~1 in the wall, ~0 in the hole and outside."""
+    outer = trimesh.creation.icosphere(3, radius=1.0)
+    inner = trimesh.creation.icosphere(2, radius=0.5)
+    v = np.vstack([outer.vertices, inner.vertices])
+    f = np.vstack([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)])
+    points = np.array([[0.75, 0, 0], [0, 0.1, 0], [0, 0, 1.5], [-0.3, 0.6, 0.2], [0.99, 0, 0]])
+    ours = winding_numbers(v, f, points)
+    assert np.allclose(ours, igl.winding_number(v, f, points), atol=1e-12)
+    assert np.allclose(ours, [1, 0, 0, 1, 1], atol=0.05)
+    assert winding_numbers(v, f, np.zeros((0, 3))).shape == (0,)
 
 
 def test_isin_matches_numpy():

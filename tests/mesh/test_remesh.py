@@ -6,7 +6,8 @@ import pytest
 import trimesh
 
 from cm_mitsuba.mesh.checks import surface_defects as mesh_defects
-from cm_mitsuba.mesh.remesh import edge_lengths, project_to_sdf, remesh_band, unique_edges, valences
+from cm_mitsuba.mesh.remesh import BandRemesher, edge_lengths, project_to_sdf, remesh_band, unique_edges, valences
+from cm_mitsuba.parallel import Beside
 
 
 def _sphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -61,6 +62,28 @@ def test_band_reaches_target_and_keeps_the_rest(scale, dtype):
     tol = 1e-6 if dtype == np.float64 else 1e-6 + 2 * np.finfo(np.float32).eps
     assert np.abs(np.linalg.norm(r.vertices[free].astype(np.float64), axis=1) - 1).max() < tol
     assert f"splits={r.n_splits}" in repr(r)
+
+
+def test_one_band_remeshed_toward_two_fields_is_each_fields_own_remeshing():
+    """The first pass, made once (here in another thread), is shared; each field's result is the one a
+    remesh_band of its own gives, bit for bit, in whatever order the fields come."""
+    v, f = _sphere(3)
+    mask = v[:, 2] > 0.3
+    target = 0.6 * np.median(edge_lengths(v, f))
+    onto = {r: (lambda p, r=r: project_to_sdf(p, lambda q: np.linalg.norm(q, axis=1) - r,
+                                              lambda q: q / np.linalg.norm(q, axis=1, keepdims=True)))
+            for r in (1.0, 1.05)}
+    remesher = BandRemesher(v, f, mask, target)
+    Beside(remesher.prepare).result()
+    ours = [remesher.remeshed(3, onto[r]) for r in (1.05, 1.0, 1.05)]
+    for r, got in zip((1.05, 1.0, 1.05), ours):
+        own = remesh_band(v, f, mask, target, iterations=3, project=onto[r])
+        for name in ("vertices", "faces", "free_mask", "old_to_new", "kept_faces"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(own, name))
+        assert (got.n_splits, got.n_collapses, got.n_flips) == (own.n_splits, own.n_collapses, own.n_flips)
+    assert not np.array_equal(ours[0].vertices, ours[1].vertices)
+    assert remesher.serves(v, f, mask, target) and not remesher.serves(v, f, mask & (v[:, 0] > 0), target)
+    assert not remesher.serves(v.copy(), f, mask, target)
 
 
 def test_flips_raise_the_share_of_valence_six():
