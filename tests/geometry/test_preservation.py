@@ -184,6 +184,28 @@ def test_a_boolean_that_failed_on_a_self_intersecting_original_names_the_self_in
         boolean_merge((v, f), cylinder(0.3, 1.0, [0.3, -1.0, 0.0]), "union")
 
 
+def test_a_fuse_refused_before_its_boolean_leaves_no_search_running(cube, monkeypatch):
+    """M_o's self-intersection search starts before the region is checked: when the region is
+    refused, the search has ended by the time the error reaches the caller."""
+    import time
+
+    from cm_mitsuba.geometry.blend import fuse_geometry
+
+    ended = []
+
+    def slow_search(vertices, faces, among=None):
+        time.sleep(0.5)
+        ended.append(len(faces))
+        return np.zeros((0, 2), np.int64)
+
+    monkeypatch.setattr(boolean_module, "self_intersecting_face_pairs", slow_search)
+    monkeypatch.delenv("CM_MITSUBA_THREADS", raising=False)
+    v_r, f_r = cylinder(0.3, 1.0, [0.3, -1.0, 0.0])
+    with pytest.raises(MeshDefectError, match="open boundary"):
+        fuse_geometry(cube, (v_r, f_r[1:]), cube, "union", GeometryConfig(iterations=0, progress=False))
+    assert ended == [len(cube[1])]
+
+
 def test_new_defects_ignores_what_the_original_already_had(cube):
     v, f = cube
     assert new_defects(v, f, v, f) == []
