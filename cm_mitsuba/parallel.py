@@ -27,7 +27,9 @@ class Beside(Generic[T]):
     :meth:`result` waits for it and returns its value or raises its exception. Where :func:`serial`,
     nothing runs until :meth:`result` is asked for. :meth:`settle` waits for a call that is running
     and never starts one: what a caller that fails before it needs the result does, so no step is
-    left running behind it. Ctrl-C while waiting raises at once (the thread is a daemon).
+    left running behind it; ``with Beside(call) as step:`` settles it when the block is left, however.
+    :meth:`done` is a step that has its value already. Ctrl-C while waiting raises at once (the
+    thread is a daemon).
     """
 
     def __init__(self, call: Callable[[], T]):
@@ -39,6 +41,19 @@ class Beside(Generic[T]):
         if not serial():
             self._thread = threading.Thread(target=self._run, name="cm-mitsuba-step", daemon=True)
             self._thread.start()
+
+    @classmethod
+    def done(cls, value: T) -> "Beside[T]":
+        """A step that has ended with ``value``: nothing runs (for callers with nothing to look for)."""
+        step = cls.__new__(cls)
+        step._call, step._value, step._error, step._done, step._thread = (lambda: value), value, None, True, None
+        return step
+
+    def __enter__(self) -> "Beside[T]":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.settle()
 
     def _run(self) -> None:
         try:

@@ -75,3 +75,16 @@ def test_on_one_core_a_step_beside_runs_only_when_its_result_is_asked_for(monkey
     step.settle()                                 # a caller that fails first never starts it
     assert ran == []
     assert step.result() == 7 and step.result() == 7 and ran == [threading.main_thread().name]
+
+
+def test_a_step_beside_used_as_a_block_has_ended_when_the_block_is_left_and_done_runs_nothing(monkeypatch):
+    monkeypatch.delenv("CM_MITSUBA_THREADS", raising=False)
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
+    ended = []
+    with pytest.raises(KeyError):
+        with Beside(lambda: time.sleep(0.3) or ended.append(True)):
+            raise KeyError("the caller failed first")
+    assert ended == [True]
+    with Beside.done(5) as step:
+        pass
+    assert step.result() == 5 and "done" in repr(step)

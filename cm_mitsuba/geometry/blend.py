@@ -732,21 +732,17 @@ def blend_geometry(boolean: BooleanResult, reference_vertices: np.ndarray, refer
     target_edge = cfg.target_edge or band_edge_length(vt, ft, regions, ve, fe)
 
     # The band's first remeshing pass is the same whatever field it is bound to: made once, beside
-    # the grids and the supervision renders (which leave part of the second core idle)
+    # the grids and the supervision renders (which leave part of the second core idle), and ended
+    # before the loop, which keeps both cores busy
     remesher = BandRemesher(vt, ft, free, target_edge)
-    first_pass = Beside(remesher.prepare) if cfg.remesh_iterations else None
-    try:
+    with Beside(remesher.prepare) if cfg.remesh_iterations else Beside.done(None) as first_pass:
         grid, box, node_free, surfaces = _band_grid((vt, ft), (ve, fe), free, regions, target_edge, cfg)
         # mask^opt is M_t^opt's (the paper's), the frozen coincident faces included: Γ's boundary is then
         # M_t^opt's edge, where M_e has rejoined M_o. Cut at the frozen faces, it sat on the fillet's
         # foot, where n_e and n_t differ, and n_p bent the fillet back toward the Boolean's crease: the
         # optimisation then moved away from M_e and lost to its own warm start (finding 27).
         targets = _supervision((vt, ft), (ve, fe), opt, opt[ft].all(axis=1), regions, cfg)
-    finally:
-        if first_pass is not None:
-            first_pass.settle()    # before the loop, which keeps both cores busy
-    if first_pass is not None:
-        first_pass.result()
+    first_pass.result()
     binder = _Binder(boolean, (ve, fe), free, regions, grid, box, targets, target_edge, cfg, start, surfaces,
                      remesher)
     timings = {"setup": time.perf_counter() - start}
@@ -886,11 +882,13 @@ def _band_grid(boolean_mesh, reference_mesh, free: np.ndarray, regions: Intersec
     surface_t = MeshDistance(vt, ft)
     grid = SDFGrid.from_mesh(vt, ft, cfg.grid_resolution, bbox=(lo, hi), distance=surface_t)
     weight = node_weights(grid, vt[free], vt[~free], cfg.falloff * regions.eps1)
-    surface_e = MeshDistance(ve, fe) if cfg.warm_start else Surface(ve, fe)
     if cfg.warm_start:
+        surface_e = MeshDistance(ve, fe)
         reference_grid = SDFGrid.from_mesh(ve, fe, cfg.grid_resolution, bbox=(lo, hi), distance=surface_e)
         w = weight.reshape(grid.shape)  # node_positions() is in storage order
         grid.values = mi.TensorXf(((1 - w) * grid.to_numpy() + w * reference_grid.to_numpy()).astype(np.float32))
+    else:
+        surface_e = Surface(ve, fe)
     return grid, (lo, hi), mi.Float(weight.astype(np.float32)), (surface_t, surface_e)
 
 
@@ -1042,8 +1040,7 @@ def _checked_boolean(original: tuple[np.ndarray, np.ndarray], region, operation:
     :class:`~cm_mitsuba.errors.InvalidResult` when it is not a valid solid."""
     v_o, f_o = original
     # M_o's own self-intersections (1 s at 100k faces) are looked for beside all that follows
-    original_pairs = original_self_intersections(*weld(v_o, f_o)[:2])
-    try:
+    with original_self_intersections(*weld(v_o, f_o)[:2]) as original_pairs:
         edge = float(np.median(edge_lengths(v_o, f_o)))
         parts = region if operation.two_parts else (region,)
         if check_region:
@@ -1060,9 +1057,6 @@ def _checked_boolean(original: tuple[np.ndarray, np.ndarray], region, operation:
         refined = tuple(refine_mesh(*part, max_edge=edge, where=near) for part in parts)
         boolean = boolean_merge((v_o, f_o), refined if operation.two_parts else refined[0], operation,
                                 check_region_self_intersections=False, original_pairs=original_pairs)
-    finally:
-        if original_pairs is not None:
-            original_pairs.settle()
     # With the region checked for self-intersections, the Boolean of two clean solids has none
     # (manifold3d guarantees it); the other checks are cheap.
     boolean_defects = new_defects(boolean.vertices, boolean.faces, v_o, f_o,

@@ -694,8 +694,9 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
     # The Boolean needs only M_o's holes: its self-intersections (1 s of a 100k-face mesh) are
     # looked for beside everything else it does and judged after it, and where they are near the
     # edit they are named even when they made the Boolean fail. (Not on NaNs: those are an error.)
-    search = (original_pairs or original_self_intersections(v_o, f_o)) if check_self_intersections else None
-    try:
+    search = (original_pairs or original_self_intersections(v_o, f_o)) if check_self_intersections \
+        else Beside.done(np.zeros((0, 2), np.int64))
+    with search:
         operands, notes = _operands(region, operation, check_region)
         surfaces = [(v, f) for v, f, _ in operands.values()]
         diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0))) if len(v_o) else 0.0
@@ -704,10 +705,7 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
         if errors:
             raise MeshDefectError("original cannot enter a Boolean: " + "; ".join(errors))
         merged, failure = _caught(lambda: _merged(v_o, f_o, kept_o, operands, operation, far_holes, diag))
-        pairs = search.result() if search is not None else np.zeros((0, 2), np.int64)
-    finally:
-        if search is not None:
-            search.settle()
+        pairs = search.result()
     errors, more = _intersections_judged(pairs, v_o[f_o], near_edit, radius)
     if errors:
         raise MeshDefectError("original cannot enter a Boolean: " + "; ".join(errors))
@@ -718,11 +716,11 @@ def boolean_merge(original, region, operation: Operation | str = Operation.INSER
                          tuple(notes + found + more))
 
 
-def original_self_intersections(welded_vertices: np.ndarray, welded_faces: np.ndarray) -> Beside | None:
+def original_self_intersections(welded_vertices: np.ndarray, welded_faces: np.ndarray) -> Beside:
     """M_o's self-intersecting face pairs (of ``weld(original)``), looked for beside the caller's own
-    work, for :func:`boolean_merge`'s ``original_pairs``; None on NaNs (an error anyway)."""
+    work, for :func:`boolean_merge`'s ``original_pairs``; none looked for on NaNs (an error anyway)."""
     if not len(welded_faces) or not np.isfinite(welded_vertices).all():
-        return None
+        return Beside.done(np.zeros((0, 2), np.int64))
     return Beside(lambda: self_intersecting_face_pairs(welded_vertices, welded_faces))
 
 

@@ -195,7 +195,7 @@ def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray)
 
     The exact sum, as ``igl.winding_number`` makes it, for the handful of probe points of a
     Boolean's pieces: libigl spends ~0.5 s on a 100k-face mesh whatever the number of points,
-    this ~10 ms per point. For many points, use libigl's fast (hierarchical) winding number.
+    this ~20 ms per point. For many points, use libigl's fast (hierarchical) winding number.
     """
     tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
     out = np.zeros(len(points))
