@@ -81,11 +81,11 @@ def main() -> None:
                 # which goes first alternates: the first of a pair pays for cold caches
                 for tree in (list(trees) if k % 2 else list(reversed(trees))):
                     runs[tree].append(_fuse(case, trees[tree], tmp / f"{name}_{tree}{k}", args.iterations))
-            results[name] = {"faces": case["faces"], **_summary(runs["this"])}
+            summary = {tree: _summary(runs[tree]) for tree in trees}
+            results[name] = {"faces": case["faces"], **summary["this"]}
             if args.baseline:
-                results[name]["baseline"] = _summary(runs["baseline"])
-            for tree in trees:
-                r = _summary(runs[tree])
+                results[name]["baseline"] = summary["baseline"]
+            for tree, r in summary.items():
                 if "wall_s" in r:
                     print(f"{name} ({tree}): {case['faces']} faces, median of {r['runs']}: {r['wall_s']:.1f} s wall, "
                           f"loop {r['loop_s']:.1f} s (outside the loop {100 * r['outside_loop_share']:.0f}%), "
