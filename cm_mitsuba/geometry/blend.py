@@ -33,7 +33,7 @@ from .boolean import (ORIGINAL, BooleanMergeError, BooleanResult, boolean_merge,
 from ..render.cameras import View, rig
 from ..errors import InvalidResult, ctrl_c_stops
 from ..parallel import Beside, concurrently
-from ..mesh.core import Surface, barycentric, checked_arrays, isin, position_ids, unit_rows, vertex_normals, within
+from ..mesh.core import Surface, barycentric, checked_arrays, isin, position_ids, row_norms, unit_rows, vertex_normals, within
 from .poisson import poisson_blend
 from .region import EPS0_FRACTION, EPS1_FRACTION, IntersectionRegions, intersection_regions
 from .metrics import angles_between
@@ -221,7 +221,7 @@ def _signed_distance_gradient(distance: MeshDistance, p: np.ndarray) -> tuple[np
     direction from the closest point, or the pseudonormal there for points on the surface."""
     s, c, n = distance.signed(p)
     away = p - c
-    length = np.linalg.norm(away, axis=1)
+    length = row_norms(away)
     on = length < 1e-12
     g = np.where(on[:, None], n, np.sign(s)[:, None] * away / np.maximum(length, 1e-300)[:, None])
     return s, unit_rows(g)
@@ -352,7 +352,7 @@ def coincident_original(boolean: BooleanResult, reference: tuple[np.ndarray, np.
     a, b = unique_edges(ft).T
     idx = np.flatnonzero(candidate)
     if len(idx):
-        length = np.linalg.norm(vt[a] - vt[b], axis=1)
+        length = row_norms(vt[a] - vt[b])
         mean_edge = np.bincount(np.r_[a, b], np.r_[length, length], len(vt)) / np.maximum(
             np.bincount(np.r_[a, b], minlength=len(vt)), 1)
         gap = np.sqrt(igl.point_mesh_squared_distance(vt[idx], *reference)[0])
@@ -527,7 +527,7 @@ def normal_deviation(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, 
     corners = reference.faces[face]
     smooth = np.einsum("nk,nkd->nd", barycentric(point, reference.vertices[corners]), normals[corners])
     angle = angles_between(n, smooth)
-    return np.array([np.percentile(angle, 95), np.average(angle, weights=np.linalg.norm(n, axis=1) + 1e-30)])
+    return np.array([np.percentile(angle, 95), np.average(angle, weights=row_norms(n) + 1e-30)])
 
 
 def settle(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, boolean: Surface, reference: Surface,
@@ -658,7 +658,7 @@ def folded_faces(vertices: np.ndarray, faces: np.ndarray, grad, min_cos: float =
     p = vertices[faces]
     n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     g = grad(p.mean(axis=1))
-    cos = np.einsum("ij,ij->i", n, g) / np.maximum(np.linalg.norm(n, axis=1) * np.linalg.norm(g, axis=1), 1e-30)
+    cos = np.einsum("ij,ij->i", n, g) / np.maximum(row_norms(n) * row_norms(g), 1e-30)
     return cos < min_cos
 
 
@@ -1075,6 +1075,7 @@ class _Guard:
     def __init__(self, boolean: BooleanResult, reference, original):
         self.boolean, self.reference, self.original = boolean, reference, original
         self.plain: dict[float, dict] = {}
+        self.figured = None         # the reference with its normals, its tree and M_o's: made once
         self.seconds = 0.0
 
     def judge(self, blends: list[BlendResult]) -> list[tuple[list[str], float | None, dict]]:
@@ -1082,9 +1083,12 @@ class _Guard:
         :func:`seam_score` when it is not, and its :func:`seam_figures`."""
         t0 = time.perf_counter()
         b, eps1 = self.boolean, blends[0].regions.eps1
+        if self.figured is None:
+            ref = (np.asarray(self.reference[0], np.float64), np.asarray(self.reference[1], np.int64))
+            self.figured = (*ref, vertex_normals(*ref)), (Surface(*ref), Surface(*self.original))
 
         def figures_of(v, f) -> dict:
-            return seam_figures(v, f, b, eps1, self.reference, self.original)
+            return seam_figures(v, f, b, eps1, *self.figured, self.original)
 
         def checked(blend: BlendResult) -> tuple[list[str], dict]:
             defects = new_defects(blend.vertices, blend.faces, *self.original, embedded=(b.vertices, b.faces))
@@ -1102,9 +1106,10 @@ class _Guard:
         return verdicts
 
 
-def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference, original) -> dict:
+def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference, trees, original) -> dict:
     """The seam figures the guard compares: the largest dihedral angle within 2% of V_in, and the
-    band's (within eps1 of V_in) deviation from the reference (:func:`~cm_mitsuba.geometry.metrics.band_figures`)."""
+    band's (within eps1 of V_in) deviation from the reference (:func:`~cm_mitsuba.geometry.metrics.band_figures`:
+    ``reference`` with its vertex normals, ``trees`` the reference's and the original's)."""
     from .metrics import band_faces, band_figures, dihedral_angles
 
     diag = float(np.linalg.norm(boolean.vertices.max(0) - boolean.vertices.min(0)))
@@ -1112,13 +1117,12 @@ def seam_figures(vertices, faces, boolean: BooleanResult, eps1: float, reference
     # plus the longest edge: the angles are taken on those faces only (the same angles, a fraction
     # of the work on a large mesh).
     tri = vertices[faces]
-    longest = float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()) if len(faces) else 0.0
+    longest = float(row_norms(tri - np.roll(tri, 1, axis=1)).max()) if len(faces) else 0.0
     around = faces[within(tri.mean(axis=1), boolean.seam_points, 0.02 * diag + longest)]
     angles = dihedral_angles(vertices, around)
     near = within(vertices[angles.edges].mean(axis=1), boolean.seam_points, 0.02 * diag)
-    ref = (np.asarray(reference[0], np.float64), np.asarray(reference[1], np.int64))
     figures = band_figures(vertices, faces, band_faces(vertices, faces, boolean.seam_points, eps1),
-                           (*ref, vertex_normals(*ref)), original, samples=6000)
+                           reference, original, samples=6000, trees=trees)
     return {"dihedral_seam_max": float(angles.degrees[near].max()) if near.any() else 0.0,
             "band_normal_p95": figures["normal_p95"], "band_normal_mean": figures["normal_mean"],
             "band_chamfer": figures["chamfer"]}

@@ -38,7 +38,7 @@ from ..spec import Operation
 from ..mesh.checks import (MeshDefectError, as_mesh_arrays, box_pairs, describe_where, directed_edges,
                            edge_keys, edge_report, mesh_defects, self_intersecting_face_pairs, triangles_intersect,
                            weld)
-from ..mesh.core import (isin, position_ids, signed_volume, unique_rows, unit_rows, verbatim_faces, vertex_normals,
+from ..mesh.core import (isin, position_ids, row_norms, signed_volume, stable_order, unique_rows, unit_rows, verbatim_faces, vertex_normals,
                          winding_numbers)
 
 __all__ = [
@@ -350,7 +350,7 @@ def original_defects(vertices: np.ndarray, faces: np.ndarray, operands: list[tup
     errors, notes, far_holes = [], [], []
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
     tri = v[f]
-    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    longest = row_norms(tri - np.roll(tri, 1, axis=1)).max(axis=1)
     # Only vertices within the work radius of a face near the edit are judged by their distance;
     # those farther than that plus two edges are not near (they could not be even a hole's nearest)
     dist = _distance_to(v, operands, work_radius + 2.0 * float(longest.max(initial=0.0)))
@@ -528,7 +528,7 @@ def _far_kept(v_o: np.ndarray, f_o: np.ndarray, near: np.ndarray, removers: list
     he = directed_edges(f_o[far])
     owner = np.repeat(np.arange(len(far)), 3)
     keys = np.minimum(he[:, 0], he[:, 1]) * len(v_o) + np.maximum(he[:, 0], he[:, 1])
-    order = np.argsort(keys, kind="stable")
+    order = stable_order(keys, len(v_o) ** 2)
     same = keys[order][1:] == keys[order][:-1]
     a, b = owner[order][:-1][same], owner[order][1:][same]
     n_pieces, piece = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(far),) * 2),
@@ -790,7 +790,7 @@ def refine_mesh(vertices: np.ndarray, faces: np.ndarray, max_edge: float,
         corners = np.stack([f, np.roll(f, -1, axis=1)], axis=2)          # (F,3,2): edge k = (f[k], f[k+1])
         keys = np.sort(corners, axis=2).reshape(-1, 2)
         edges, inverse = unique_rows(keys, return_inverse=True)
-        length = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+        length = row_norms(v[edges[:, 0]] - v[edges[:, 1]])
         long = length > max_edge
         if where is not None and long.any():
             long[long] = where(0.5 * (v[edges[long, 0]] + v[edges[long, 1]]))

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..mesh.checks import mesh_validity
-from ..mesh.core import closest_points, sample_surface, unique_rows, unit_rows, within
+from ..mesh.core import Surface, closest_points, corner_sums, row_norms, sample_surface, stable_order, unique_rows, unit_rows, within
 
 __all__ = ["EdgeAngles", "dihedral_angles", "sample_surface", "chamfer_distance",
            "boundary_step", "identical_vertex_mask", "seam_metrics"]
@@ -63,13 +63,13 @@ def dihedral_angles(vertices: np.ndarray, faces: np.ndarray) -> EdgeAngles:
     owner = np.repeat(np.arange(len(f)), 3)
     edges, inverse, counts = unique_rows(keys, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
-    order = np.argsort(inverse, kind="stable")
+    order = stable_order(inverse, len(edges))
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     interior = np.flatnonzero(counts == 2)
     fa, fb = owner[order[first[interior]]], owner[order[first[interior] + 1]]
     n = _face_normals(v, f)
     cos = np.einsum("ij,ij->i", n[fa], n[fb])
-    sin = np.linalg.norm(np.cross(n[fa], n[fb]), axis=1)
+    sin = row_norms(np.cross(n[fa], n[fb]))
     return EdgeAngles(edges[interior], np.degrees(np.arctan2(sin, cos)))
 
 
@@ -118,7 +118,8 @@ def band_faces(v: np.ndarray, f: np.ndarray, seam: np.ndarray, radius: float) ->
     return within(v[f].mean(axis=1), seam, radius)
 
 
-def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: int = 0) -> dict:
+def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: int = 0,
+                 trees: tuple[Surface, Surface] | None = None) -> dict:
     """The band (faces ``band``) against the reference, on area-uniform samples:
 
     ``normal_p95`` / ``normal_mean``: degrees between the band's face normal and the
@@ -133,7 +134,8 @@ def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: i
     original, whatever its orientation: that takes in a fillet's foot, which meets M_o
     tangentially but turns away from it (on the fidelity suite M_e's own normals there are
     4-16 deg from M_o's), where the band should follow M_e. ``reference`` is
-    ``(vertices, faces, vertex normals)``, ``original`` ``(vertices, faces)``.
+    ``(vertices, faces, vertex normals)``, ``original`` ``(vertices, faces)``; ``trees``: their
+    :class:`~cm_mitsuba.mesh.core.Surface` (the same two meshes), kept by a caller that asks often.
     """
     from ..mesh.core import face_normals
 
@@ -147,10 +149,11 @@ def band_figures(v, f, band, reference, original, samples: int = 20_000, seed: i
     fb = f[band]
     s = sample_surface(v, fb, samples, seed)
     n = face_normals(v, fb)[s.faces]
-    c = closest_points(s.points, ref_v, ref_f)
+    ref_tree, o_tree = trees or (Surface(ref_v, ref_f), Surface(o_v, o_f))
+    c = ref_tree.closest_points(s.points)
     dist, face, bary, on_ref = c.distance, c.face, c.bary, c.point
     dev = angles_between(n, np.einsum("nk,nkd->nd", bary, ref_n[ref_f[face]]))
-    c_o = closest_points(on_ref, o_v, o_f)
+    c_o = o_tree.closest_points(on_ref)
     d_eo, face_o = c_o.distance, c_o.face
     o_n = face_normals(o_v, o_f)[face_o]
     near = d_eo < COINCIDENT * diag
@@ -193,19 +196,13 @@ def boundary_step(vertices: np.ndarray, faces: np.ndarray, band_vertex_mask: np.
     area_n = _face_normals(v, f, unit=False)
 
     def one_sided(vertex: np.ndarray, use: np.ndarray) -> np.ndarray:
-        n = _vertex_normals(v, f[use], area_n[use])[vertex]
-        none = np.linalg.norm(n, axis=1) == 0
-        n[none] = _vertex_normals(v, f, area_n)[vertex[none]]
+        n = corner_sums(f[use], area_n[use], len(v))[vertex]
+        none = row_norms(n) == 0
+        n[none] = corner_sums(f, area_n, len(v))[vertex[none]]
         return unit_rows(n)
 
     n = unit_rows(one_sided(u, band[f].all(axis=1)) + one_sided(w, ~band[f].any(axis=1)))
     return np.abs(np.einsum("ij,ij->i", v[u] - v[w], n))
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray, area_n: np.ndarray) -> np.ndarray:
-    """Sum (V,3) of the faces' ``area_n`` at each vertex (one bincount per axis: np.add.at is 7x slower)."""
-    corners, weights = f.ravel(), np.repeat(area_n, 3, axis=0)
-    return np.stack([np.bincount(corners, weights[:, a], len(v)) for a in range(3)], axis=1)
 
 
 # ----------------------------------------------------------------------------

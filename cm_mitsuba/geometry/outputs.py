@@ -115,29 +115,83 @@ def _written_files(out: Path, boolean: BooleanResult, blend: BlendResult, views)
     return files
 
 
-def write_loss_curve(path: Path, losses: list[float]) -> Path:
-    """L_geo per iteration, log scale, with a running median."""
-    # A bare Figure on the Agg canvas: pyplot (and the user's backend, e.g. a notebook's inline
-    # one) stays untouched.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def write_loss_curve(path: Path, losses: list[float], size: tuple[int, int] = (500, 300)) -> Path:
+    """L_geo per iteration on a log scale (grey) with its running median (blue), as a PNG.
+
+    Drawn with Pillow: matplotlib's import and first figure cost ~1 s of CPU at the end of every
+    fuse, about a tenth of what a 100k-face fuse spends outside its loop.
+    """
+    from PIL import Image, ImageDraw, ImageFont
 
     from ..io.files import atomic_path
 
-    y = np.asarray(losses)
+    y = np.asarray(losses, np.float64)
     k = max(1, len(y) // 50)
     smooth = np.array([np.median(y[max(0, i - k):i + k + 1]) for i in range(len(y))])
-    fig = Figure(figsize=(5, 3), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    ax.semilogy(y, color="0.75", lw=0.8, label="L_geo")
-    ax.semilogy(smooth, color="C0", lw=1.5, label="running median")
-    ax.set_xlabel("iteration")
-    ax.legend()
-    fig.tight_layout()
+    positive = y[np.isfinite(y) & (y > 0)]
+    lo_dec, hi_dec = (np.log10(positive.min()), np.log10(positive.max())) if len(positive) else (-1.0, 0.0)
+    pad = max(0.05 * (hi_dec - lo_dec), 0.02)
+    lo_dec, hi_dec = lo_dec - pad, hi_dec + pad
+    w, h = size
+    left, right, top, bottom = 52, 12, 12, 38
+    font = ImageFont.load_default(size=11)
+    image = Image.new("RGB", size, "white")
+    draw = ImageDraw.Draw(image)
+    n = max(len(y) - 1, 1)
+
+    def xy(values: np.ndarray) -> list[tuple[float, float]]:
+        ok = np.isfinite(values) & (values > 0)
+        t = (np.log10(np.where(ok, values, 1.0)) - lo_dec) / (hi_dec - lo_dec)
+        px = left + (w - left - right) * np.arange(len(values)) / n
+        py = top + (h - top - bottom) * (1.0 - t)
+        return [(float(a), float(b)) for a, b, good in zip(px, py, ok) if good]
+
+    for value in _log_ticks(lo_dec, hi_dec):                             # grid and labels
+        py = top + (h - top - bottom) * (1.0 - (np.log10(value) - lo_dec) / (hi_dec - lo_dec))
+        draw.line([(left, py), (w - right, py)], fill=(232, 232, 232))
+        draw.text((left - 5, py), f"{value:.3g}", fill="black", font=font, anchor="rm")
+    step = _nice_step(len(y))
+    for it in np.arange(0, len(y) + 1, step):                           # iterations
+        px = left + (w - left - right) * it / n
+        if px <= w - right + 0.5:
+            draw.line([(px, h - bottom), (px, h - bottom + 4)], fill="black")
+            draw.text((px, h - bottom + 6), str(int(it)), fill="black", font=font, anchor="ma")
+    draw.text(((left + w - right) / 2, h - 4), "iteration", fill="black", font=font, anchor="md")
+    for values, colour, width in ((y, (191, 191, 191), 1), (smooth, (31, 119, 180), 2)):
+        points = xy(values)
+        if len(points) > 1:
+            draw.line(points, fill=colour, width=width, joint="curve")
+    draw.rectangle([left, top, w - right, h - bottom], outline="black")
+    for row, (label, colour, width) in enumerate((("L_geo", (191, 191, 191), 1),
+                                                  ("running median", (31, 119, 180), 2))):
+        ly = top + 12 + 15 * row
+        draw.line([(w - right - 130, ly), (w - right - 108, ly)], fill=colour, width=width)
+        draw.text((w - right - 102, ly), label, fill="black", font=font, anchor="lm")
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
+        image.save(tmp, format="PNG")
     return path
+
+
+def _log_ticks(lo: float, hi: float) -> list[float]:
+    """Values 1, 2 and 5 x 10^k between 10^lo and 10^hi (every digit where that gives fewer than
+    three, as on a curve that spans less than a decade; whole decades, every n-th, where it gives
+    more than eight)."""
+    decades = np.arange(np.floor(lo), np.ceil(hi) + 1)
+    for digits in ((1, 2, 5), tuple(range(1, 10))):
+        ticks = [m * 10.0 ** d for d in decades for m in digits if lo <= np.log10(m) + d <= hi]
+        if len(ticks) >= 3:
+            break
+    if len(ticks) > 8:
+        inside = [d for d in decades if lo <= d <= hi]
+        ticks = [10.0 ** d for d in inside[::int(np.ceil(len(inside) / 8))]]
+    return ticks
+
+
+def _nice_step(n: int, ticks: int = 5) -> int:
+    """An iteration step of 1, 2 or 5 x 10^k giving about ``ticks`` ticks over ``n`` iterations."""
+    raw = max(n / ticks, 1.0)
+    base = 10 ** int(np.floor(np.log10(raw)))
+    return int(next(m * base for m in (1, 2, 5, 10) if m * base >= raw))
 
 
 def rejection_message(report: dict) -> str:

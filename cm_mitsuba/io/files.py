@@ -297,9 +297,9 @@ def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
         if suffix == ".ply":
             tmp.write_bytes(_ply_bytes(v, f, rgb))
         elif suffix == ".obj":
-            lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()]
-            lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f.tolist()]
-            tmp.write_text("\n".join(lines) + "\n")
+            # one %-format per block (repr: the shortest text that reads back the same bits)
+            tmp.write_text(("v %r %r %r\n" * len(v)) % tuple(v.ravel().tolist())
+                           + ("f %d %d %d\n" * len(f)) % tuple((f + 1).ravel().tolist()))
         else:
             import trimesh
 

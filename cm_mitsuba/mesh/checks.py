@@ -11,7 +11,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import BadInput
-from .core import isin, signed_volume, unique_rows
+from .core import isin, row_norms, signed_volume, stable_order, unique_rows, unique_values
 
 __all__ = ["MeshDefectError", "as_mesh_arrays", "weld", "clean_mesh", "self_intersecting_face_pairs", "box_pairs", "triangles_intersect",
            "directed_edges", "edge_keys", "edge_report", "describe_where", "mesh_defects", "surface_defects",
@@ -66,7 +66,7 @@ def weld(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     v = v[kept]
     # Faces that repeat an index (often created by the weld) or span no area.
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
-    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    area2 = row_norms(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]))
     with np.errstate(invalid="ignore"):
         zero = area2 == 0.0
     f = f[~(repeated | zero)]
@@ -109,7 +109,7 @@ def triangles_intersect(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     axes = np.stack(axes, axis=1)                                   # (k,17,3)
     pa = np.einsum("kad,kvd->kav", axes, a)
     pb = np.einsum("kad,kvd->kav", axes, b)
-    slack = tol * np.linalg.norm(axes, axis=2)
+    slack = tol * row_norms(axes)
     separated = (pa.max(2) < pb.min(2) + slack) | (pb.max(2) < pa.min(2) + slack)
     return ~separated.any(axis=1)
 
@@ -150,6 +150,37 @@ def box_pairs(lo: np.ndarray, hi: np.ndarray, tol: float, interest: np.ndarray |
             for a, b in box_pairs(lo[sub], hi[sub], tol, interest[sub]):
                 yield sub[a], sub[b]
             return
+    owner, key, c_lo, dims, big = _cell_entries(lo, hi, tol, interest)
+    group_end = np.searchsorted(key, key, side="right")
+    # per-axis columns: millions of candidate pairs are tested one axis at a time (reductions over
+    # rows of three cost 4x as much)
+    cx, cy, cz = (np.ascontiguousarray(c_lo[:, d]) for d in range(3))
+    lx, ly, lz = (np.ascontiguousarray(lo[:, d]) for d in range(3))
+    hx, hy, hz = (np.ascontiguousarray(hi[:, d] + tol) for d in range(3))
+    for i, j in _range_pairs(np.arange(len(owner)) + 1, group_end):
+        a, b = np.minimum(owner[i], owner[j]), np.maximum(owner[i], owner[j])
+        # a pair is listed by the one cell holding the lower corner of the two boxes' overlap (the
+        # cells' keys are one-to-one: dims leaves a spare index on each axis)
+        corner = (np.maximum(cx[a], cx[b]) * dims[1] + np.maximum(cy[a], cy[b])) * dims[2] + np.maximum(cz[a], cz[b])
+        keep = (key[i] == corner) & (a != b)
+        if interest is not None:
+            keep &= interest[a] | interest[b]
+        a, b = a[keep], b[keep]
+        overlap = ((lx[b] <= hx[a]) & (lx[a] <= hx[b]) & (ly[b] <= hy[a]) & (ly[a] <= hy[b])
+                   & (lz[b] <= hz[a]) & (lz[a] <= hz[b]))
+        yield a[overlap], b[overlap]
+    for g in np.flatnonzero(big):
+        others = np.flatnonzero(np.all((lo <= hi[g] + tol) & (lo[g] <= hi + tol), axis=1))
+        others = others[(others != g) & (big[others] <= (others > g))]    # big-big pairs once
+        if interest is not None:
+            others = others[interest[others] | interest[g]]
+        yield np.minimum(g, others), np.maximum(g, others)
+
+
+def _cell_entries(lo: np.ndarray, hi: np.ndarray, tol: float, interest: np.ndarray | None):
+    """:func:`box_pairs`' grid: one entry per (box, cell it touches), sorted by the cell's key
+    (``owner``, ``key``), each box's lowest cell (``c_lo``), the grid's ``dims``, and the boxes too
+    big to list (``big``, more than 27 cells), which are paired by a direct test instead."""
     extent = np.maximum((hi - lo).max(axis=1), tol)
     cell = 2.0 * float(np.median(extent)) or 1.0
     origin = lo.min(axis=0)
@@ -158,7 +189,6 @@ def box_pairs(lo: np.ndarray, hi: np.ndarray, tol: float, interest: np.ndarray |
     span = c_hi - c_lo + 1
     dims = c_hi.max(axis=0) + 2
     count = span.prod(axis=1)
-    # big boxes (many cells) are paired with everything by a direct box test instead
     big = count > 27
     small = np.flatnonzero(~big)
     owner = np.repeat(small, count[small])
@@ -169,28 +199,10 @@ def box_pairs(lo: np.ndarray, hi: np.ndarray, tol: float, interest: np.ndarray |
     c = c_lo[owner] + offset
     key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
     if interest is not None:   # only cells that hold a box of interest
-        key_interest = np.unique(key[interest[owner]])
-        keep = isin(key, key_interest)
+        keep = isin(key, unique_values(key[interest[owner]]))
         owner, key = owner[keep], key[keep]
-        c = c[keep]
-    order = np.argsort(key, kind="stable")
-    owner, key, c = owner[order], key[order], c[order]
-    group_end = np.searchsorted(key, key, side="right")
-    for i, j in _range_pairs(np.arange(len(owner)) + 1, group_end):
-        a, b = np.minimum(owner[i], owner[j]), np.maximum(owner[i], owner[j])
-        # a pair is listed by the one cell holding the lower corner of the two boxes' overlap
-        keep = np.all(c[i] == np.maximum(c_lo[a], c_lo[b]), axis=1) & (a != b)
-        if interest is not None:
-            keep &= interest[a] | interest[b]
-        a, b = a[keep], b[keep]
-        overlap = np.all((lo[b] <= hi[a] + tol) & (lo[a] <= hi[b] + tol), axis=1)
-        yield a[overlap], b[overlap]
-    for g in np.flatnonzero(big):
-        others = np.flatnonzero(np.all((lo <= hi[g] + tol) & (lo[g] <= hi + tol), axis=1))
-        others = others[(others != g) & (big[others] <= (others > g))]    # big-big pairs once
-        if interest is not None:
-            others = others[interest[others] | interest[g]]
-        yield np.minimum(g, others), np.maximum(g, others)
+    order = stable_order(key, int(np.prod(dims.astype(np.float64))) + 1)
+    return owner[order], key[order], c_lo, dims, big
 
 
 def self_intersecting_face_pairs(vertices: np.ndarray, faces: np.ndarray,
@@ -310,12 +322,12 @@ def manifold_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     # whose faces share an edge there have a key in common
     key = np.concatenate([corner * m + f[:, [1, 2, 0]].ravel(), corner * m + f[:, [2, 0, 1]].ravel()])
     ids = np.tile(np.arange(len(corner)), 2)
-    order = np.argsort(key, kind="stable")
+    order = stable_order(key, len(corner) * m)
     key, ids = key[order], ids[order]
     same = key[1:] == key[:-1]
     joins = coo_matrix((np.ones(int(same.sum())), (ids[:-1][same], ids[1:][same])), shape=(len(corner),) * 2)
     _, label = connected_components(joins, directed=False)
-    fans = np.bincount(np.unique(corner * len(corner) + label) // len(corner), minlength=m)
+    fans = np.bincount(unique_values(corner * len(corner) + label) // len(corner), minlength=m)
     return fans[: int(n_vertices)] <= 1                 # an unused vertex has no fan: manifold
 
 
@@ -331,8 +343,8 @@ def surface_defects(vertices: np.ndarray, faces: np.ndarray, closed: bool = True
     if len(f) and (f.min() < 0 or f.max() >= len(v)):
         return ["face indices out of range"]
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
-    twice_area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    longest = np.max(np.linalg.norm(v[f] - v[f[:, [1, 2, 0]]], axis=2), axis=1) if len(f) else twice_area
+    twice_area = row_norms(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]))
+    longest = np.max(row_norms(v[f] - v[f[:, [1, 2, 0]]]), axis=1) if len(f) else twice_area
     degenerate = repeated | (twice_area <= 1e-10 * longest ** 2)
     if degenerate.any():
         out.append(f"{degenerate.sum()} degenerate faces")
@@ -365,7 +377,7 @@ def mesh_validity(vertices: np.ndarray, faces: np.ndarray,
         raise ValueError(f"expected vertices (V,3) and faces (F,3), got {v.shape} and {f.shape}")
     boundary, nonmanifold, misoriented = edge_report(f)
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    area = 0.5 * row_norms(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]))
     diag = float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
     degenerate = repeated | (area < 1e-12 * diag ** 2)
     volume = signed_volume(v, f)

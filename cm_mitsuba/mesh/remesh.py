@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 
 from .checks import manifold_vertices
-from .core import isin, unit_rows
+from .core import isin, row_norms, stable_order, unit_rows
 
 __all__ = ["BandRemesher", "RemeshResult", "remesh_band", "project_to_sdf", "unique_edges", "edge_lengths", "valences",
            ]
@@ -68,23 +68,13 @@ class _Edges:
     he_edge: np.ndarray   # (3F,) edge of every half-edge
 
 
-def _stable_order(keys: np.ndarray, span: int) -> np.ndarray:
-    """``np.argsort(keys, kind="stable")`` for integer keys in [0, span): the same permutation, from
-    an unstable sort of keys made distinct by their index (numpy's vectorised sort, ~3x faster
-    than its stable one at a band's sizes). The remesher sorts every round."""
-    n = len(keys)
-    if n < 2 or span * n >= 2 ** 62:
-        return np.argsort(keys, kind="stable")
-    return np.argsort(keys.astype(np.int64) * n + np.arange(n), kind="quicksort")
-
-
 def _edges(faces: np.ndarray) -> _Edges:
     src = faces.ravel()
     dst = faces[:, [1, 2, 0]].ravel()
     lo, hi = np.minimum(src, dst), np.maximum(src, dst)
     key = _edge_keys(lo, hi)
     n = int(hi.max()) + 1 if len(hi) else 1
-    order = _stable_order(lo.astype(np.int64) * n + hi, n * n)   # the order of (lo, hi), as of key
+    order = stable_order(lo.astype(np.int64) * n + hi, n * n)   # the order of (lo, hi), as of key
     sk = key[order]
     first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]]) if len(sk) else np.zeros(0, np.int64)
     count = np.diff(np.r_[first, len(sk)])
@@ -120,7 +110,7 @@ def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Lengths (E,) of the edges returned by :func:`unique_edges`, in the same order."""
     v = np.asarray(vertices, np.float64)
     e = unique_edges(faces)
-    return np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    return row_norms(v[e[:, 0]] - v[e[:, 1]])
 
 
 def valences(faces: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
@@ -193,7 +183,7 @@ class _Band:
         # The faces outside the band never change: their share of valences, areas and edges is fixed.
         n = len(v)
         self.outer_count = np.bincount(outer_faces.ravel(), minlength=n) + on_boundary
-        twice_area = np.linalg.norm(_face_normals(v[outer_faces]), axis=1)
+        twice_area = row_norms(_face_normals(v[outer_faces]))
         self.outer_area = np.bincount(outer_faces.ravel(), np.repeat(twice_area / 6, 3), n)
         self.outer_keys = _edges(outer_faces).key
         self.on_boundary = on_boundary
@@ -237,7 +227,7 @@ class _Band:
         todo = None
         for _ in range(_MAX_ROUNDS):
             e = _edges(self.F)
-            length = np.linalg.norm(self.P[e.lo] - self.P[e.hi], axis=1)
+            length = row_norms(self.P[e.lo] - self.P[e.hi])
             cand = (self.free[e.lo] | self.free[e.hi]) & (e.count == 2) & (length > max_len)
             # One sweep over the edges long at the start, as in Botsch & Kobbelt: edges made by this sweep wait
             # for the next iteration, else a frozen ring edge longer than the target spawns endless slivers.
@@ -273,7 +263,7 @@ class _Band:
         for _ in range(_MAX_ROUNDS):
             e = _edges(self.F)
             a, b = e.lo, e.hi
-            length = np.linalg.norm(self.P[a] - self.P[b], axis=1)
+            length = row_norms(self.P[a] - self.P[b])
             _, pinned = self.features(e)
             cand = np.flatnonzero(self.free[a] & self.free[b] & ~pinned[a] & ~pinned[b] & (e.count == 2)
                                   & (length < min_len) & ~isin(e.key, rejected))
@@ -283,7 +273,7 @@ class _Band:
             own, w = self._collapse_ring(corners, a[cand], b[cand])
             mid = 0.5 * (self.P[a[cand]] + self.P[b[cand]])
             too_long = np.zeros(len(cand), bool)
-            too_long[own[np.linalg.norm(mid[own] - self.P[w], axis=1) > max_len]] = True
+            too_long[own[row_norms(mid[own] - self.P[w]) > max_len]] = True
             cand = cand[~too_long]
             if not len(cand):
                 break
@@ -347,7 +337,7 @@ class _Band:
         Q[np.arange(len(own)), corner % 3] = mid[own]
         n_new = _face_normals(Q)
         cos = np.einsum("ij,ij->i", unit_rows(n_old), unit_rows(n_new))
-        sliver = np.linalg.norm(n_new, axis=1) < _MIN_AREA * self.target ** 2
+        sliver = row_norms(n_new) < _MIN_AREA * self.target ** 2
         bad[own[(cos < _MIN_NORMAL_COS) | sliver]] = True
         return ~bad
 
@@ -395,7 +385,7 @@ class _Band:
         n2, n3 = normal(a, d, c), normal(c, d, b)
         u2, u3 = unit_rows(n2), unit_rows(n3)
         big = _MIN_AREA * self.target ** 2
-        return ((np.linalg.norm(n2, axis=1) > big) & (np.linalg.norm(n3, axis=1) > big)
+        return ((row_norms(n2) > big) & (row_norms(n3) > big)
                 & (np.minimum(dot(u2, u3), np.minimum(dot(u2, ua), dot(u3, ua))) > _MIN_NORMAL_COS))
 
     # ---- relax & project -----------------------------------------------------------------------------------
@@ -406,7 +396,7 @@ class _Band:
         _, pinned = self.features(e)
         fn = _face_normals(P[F])
         corners = F.ravel()
-        area = np.bincount(corners, np.repeat(np.linalg.norm(fn, axis=1) / 6, 3), n)
+        area = np.bincount(corners, np.repeat(row_norms(fn) / 6, 3), n)
         area += self._grow(self.outer_area)
         normal = unit_rows(np.stack([np.bincount(corners, np.repeat(fn[:, j], 3), n) for j in range(3)], 1))
         a, b = e.lo, e.hi
@@ -445,7 +435,7 @@ def _opposite(faces: np.ndarray, he: np.ndarray) -> np.ndarray:
 
 def _csr(keys: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """``values`` grouped by ``keys`` in [0, n): (row pointers (n+1,), grouped values)."""
-    order = _stable_order(keys, n)
+    order = stable_order(keys, n)
     return np.r_[0, np.cumsum(np.bincount(keys, minlength=n))], values[order]
 
 

@@ -144,3 +144,26 @@ def test_a_fillet_foot_near_the_original_is_not_where_the_reference_coincides_wi
     follows = band_figures(bent, f, np.ones(len(f), bool), reference, (flat, f), samples=20_000)
     assert follows["coincident_mean"] == pytest.approx(0.0, abs=1e-6)
     assert follows["near_original_mean"] > 0.1
+
+
+def test_loss_curve_is_drawn_on_a_log_scale_with_its_median(tmp_path):
+    """The PNG shows both curves inside the axes, the median in its blue, the raw losses in grey;
+    a curve of one value, one with zeros and an empty one still give a picture."""
+    from PIL import Image
+
+    from cm_mitsuba.geometry.outputs import _log_ticks, write_loss_curve
+
+    rng = np.random.default_rng(0)
+    losses = list(0.02 * np.exp(-np.linspace(0, 3, 600)) * (1 + 0.3 * rng.random(600)))
+    image = np.asarray(Image.open(write_loss_curve(tmp_path / "loss.png", losses)).convert("RGB")).astype(int)
+    assert image.shape == (300, 500, 3)
+    blue = (np.abs(image - [31, 119, 180]).sum(axis=2) < 30)
+    grey = (np.abs(image - [191, 191, 191]).sum(axis=2) < 12)
+    assert blue.sum() > 600 and grey.sum() > 600
+    rows = np.flatnonzero(blue[:, 60:350].any(axis=1))
+    assert rows.max() - rows.min() > 120                           # 1.3 decades over half the plot
+    for odd in ([], [0.5], [0.0, 1.0, 0.0, 0.1], [float("nan"), 1.0, 2.0]):
+        assert Image.open(write_loss_curve(tmp_path / "odd.png", odd)).size == (500, 300)
+    assert np.allclose(_log_ticks(-2.23, -1.69), [0.006, 0.007, 0.008, 0.009, 0.01, 0.02])   # under a decade
+    assert np.allclose(_log_ticks(-3.1, -0.9), [0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1])
+    assert len(_log_ticks(-12.5, 2.5)) <= 8

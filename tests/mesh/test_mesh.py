@@ -7,7 +7,8 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from cm_mitsuba.mesh.core import Surface, isin, unique_rows, winding_numbers, within
+from cm_mitsuba.mesh.core import (Surface, _canonical_rotation, corner_sums, isin, row_norms, stable_order, unique_rows,
+                                  unique_values, winding_numbers, within)
 
 
 @pytest.mark.parametrize("rows", [
@@ -86,6 +87,74 @@ def test_isin_matches_numpy():
     test[:100] = values.ravel()[:100]
     for v, t in [(values, test), (values, test[:0]), (values[:0], test), (np.arange(10) - 5, np.array([-3, 4, 99]))]:
         assert np.array_equal(isin(v, t), np.isin(v, t))
+
+
+def test_stable_order_is_numpys_stable_argsort():
+    rng = np.random.default_rng(8)
+    for keys, span in [(rng.integers(0, 50, 5000), 50),                  # many ties: the index breaks them
+                       (rng.integers(-40, 60, 3000), 60),                # negative keys
+                       (rng.integers(0, 2 ** 40, 2000), 2 ** 40),        # too wide to carry the index: numpy's
+                       (np.array([3]), 4), (np.zeros(0, np.int64), 1)]:
+        assert np.array_equal(stable_order(keys, span), np.argsort(keys, kind="stable"))
+
+
+def test_unique_values_matches_numpy():
+    rng = np.random.default_rng(9)
+    for values in [rng.integers(0, 300, (400, 3)), rng.integers(-2 ** 50, 2 ** 50, 1000), np.zeros(0, np.int64)]:
+        assert np.array_equal(unique_values(values), np.unique(values))
+
+
+def test_corner_sums_add_in_np_add_at_order():
+    """Vertex normals are summed from face normals: the same bits as np.add.at over corners 0, 1, 2."""
+    rng = np.random.default_rng(10)
+    f = rng.integers(0, 300, (1000, 3))
+    values = rng.normal(size=(1000, 3)) * 10.0 ** rng.integers(-6, 6, (1000, 1))
+    expected = np.zeros((310, 3))
+    for k in range(3):
+        np.add.at(expected, f[:, k], values)
+    assert np.array_equal(corner_sums(f, values, 310), expected)
+
+
+def test_row_norms_are_numpys_bit_for_bit():
+    rng = np.random.default_rng(11)
+    for shape in [(2000, 3), (40, 5, 3), (300, 2), (0, 3), (50, 6)]:
+        x = rng.normal(size=shape) * 10.0 ** rng.integers(-8, 8, shape)
+        assert np.array_equal(row_norms(x), np.linalg.norm(x, axis=-1))
+        assert np.array_equal(row_norms(x, keepdims=True), np.linalg.norm(x, axis=-1, keepdims=True))
+    x32 = rng.normal(size=(100, 3)).astype(np.float32)
+    assert row_norms(x32).dtype == np.float32 and np.array_equal(row_norms(x32), np.linalg.norm(x32, axis=-1))
+    assert np.array_equal(row_norms(np.array([[3, 4, 0]])), [5.0])
+
+
+def test_canonical_rotation_is_the_lexicographically_smallest_rotation():
+    rng = np.random.default_rng(12)
+    ids = np.vstack([rng.integers(0, 1000, (500, 3)), rng.integers(0, 3, (300, 3))])   # the second: ties
+    canonical, shift = _canonical_rotation(ids)
+    for row, c, r in zip(ids, canonical, shift):
+        rotations = [tuple(np.roll(row, -k)) for k in range(3)]
+        assert tuple(c) == min(rotations) and rotations.index(tuple(c)) == r
+
+
+def test_box_pairs_finds_every_overlapping_pair_once():
+    """The grid broad phase against all pairs tested directly: small and big boxes, with and without
+    boxes of interest, boxes that only touch within the tolerance."""
+    from cm_mitsuba.mesh.checks import box_pairs
+
+    rng = np.random.default_rng(13)
+    lo = rng.random((700, 3)) * 10
+    size = np.where(rng.random((700, 1)) < 0.03, 4.0, 0.4) * rng.random((700, 3))
+    hi = lo + size
+    lo[1], hi[1] = hi[0] + [1e-10, -0.1, -0.1], hi[0] + [0.3, 0.1, 0.1]   # touches box 0 within tol
+    tol = 1e-9
+    overlap = np.all((lo[:, None] <= hi[None] + tol) & (lo[None] <= hi[:, None] + tol), axis=2)
+    for interest in [None, rng.random(700) < 0.1]:
+        keep = np.triu(overlap, 1)
+        if interest is not None:
+            keep &= interest[:, None] | interest[None]
+        expected = set(zip(*np.nonzero(keep)))
+        found = [(int(a), int(b)) for i, j in box_pairs(lo, hi, tol, interest) for a, b in zip(i, j)]
+        assert len(found) == len(set(found)) and set(found) == expected
+    assert overlap[0, 1]
 
 
 def test_manifold_vertices_answers_like_libigl():
