@@ -980,7 +980,9 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     operation = Operation.of(operation, error=BooleanMergeError)
     # before measuring it: empty or NaN meshes get a clear error (defects are judged by the Boolean)
     v_o, f_o = checked_arrays(*original, "original", MeshDefectError)
-    boolean = _checked_boolean((v_o, f_o), region, operation, config, check_region)
+    # what the guard measures candidates against needs nothing from the Boolean: made beside it
+    with Beside(lambda: _Guard.references(reference, (v_o, f_o))) as references:
+        boolean = _checked_boolean((v_o, f_o), region, operation, config, check_region)
     boolean_seconds = time.perf_counter() - start
     # The blend runs in a unit frame (centred, unit diagonal), so nothing in it depends on the
     # mesh's scale or position; results come back with the Boolean's exact coordinates.
@@ -988,7 +990,7 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     unit_boolean = replace(boolean, vertices=frame.to_unit(boolean.vertices))
     unit_reference = (frame.to_unit(np.asarray(reference[0], np.float64)), reference[1])
     base = frame.config_to_unit(config or GeometryConfig())
-    guard = _Guard(boolean, reference, (v_o, f_o))
+    guard = _Guard(boolean, references, (v_o, f_o))
     attempts = []
     valid = []                  # (score, order, blend) of the attempts that passed
     interrupted = False
@@ -1072,23 +1074,29 @@ class _Guard:
     """What :func:`fuse_geometry` asks of each candidate: no new defects, and a seam no worse than
     the plain Boolean's (whose figures are measured once per band radius)."""
 
-    def __init__(self, boolean: BooleanResult, reference, original):
-        self.boolean, self.reference, self.original = boolean, reference, original
+    def __init__(self, boolean: BooleanResult, references: Beside[tuple], original):
+        self.boolean, self.references, self.original = boolean, references, original
         self.plain: dict[float, dict] = {}
-        self.figured = None         # the reference with its normals, its tree and M_o's: made once
         self.seconds = 0.0
+
+    @staticmethod
+    def references(reference, original) -> tuple:
+        """The reference with its vertex normals, and the reference's and M_o's trees: made once for
+        every candidate's :func:`seam_figures` (asked for at the first judgement, so a bad reference
+        fails where it failed before)."""
+        ref = (np.asarray(reference[0], np.float64), np.asarray(reference[1], np.int64))
+        return (*ref, vertex_normals(*ref)), (Surface(*ref), Surface(*original))
 
     def judge(self, blends: list[BlendResult]) -> list[tuple[list[str], float | None, dict]]:
         """Per candidate (of one setting: one band radius), side by side: why it is refused, its
         :func:`seam_score` when it is not, and its :func:`seam_figures`."""
         t0 = time.perf_counter()
         b, eps1 = self.boolean, blends[0].regions.eps1
-        if self.figured is None:
-            ref = (np.asarray(self.reference[0], np.float64), np.asarray(self.reference[1], np.int64))
-            self.figured = (*ref, vertex_normals(*ref)), (Surface(*ref), Surface(*self.original))
+
+        references = self.references.result()
 
         def figures_of(v, f) -> dict:
-            return seam_figures(v, f, b, eps1, *self.figured, self.original)
+            return seam_figures(v, f, b, eps1, *references, self.original)
 
         def checked(blend: BlendResult) -> tuple[list[str], dict]:
             defects = new_defects(blend.vertices, blend.faces, *self.original, embedded=(b.vertices, b.faces))

@@ -88,7 +88,9 @@ def new_defects(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.n
     if not np.isfinite(v).all():
         return [f"non-finite coordinates in {int((~np.isfinite(v).all(axis=1)).sum())} vertices"]
     v_o, f_o = np.asarray(original_vertices, np.float64), np.asarray(original_faces, np.int64)
-    id_t, id_o = position_ids(v, v_o)
+    # one id per position over the result, M_o and the embedding mesh: one sort for both matches
+    ids = position_ids(v, v_o) if embedded is None else position_ids(v, v_o, embedded[0])
+    id_t, id_o = ids[:2]
     kept = verbatim_faces(v, f, v_o, f_o, ids=[id_t, id_o])[0] >= 0
     he = directed_edges(f)
     n = int(max(id_t.max(initial=0), id_o.max(initial=0))) + 1
@@ -109,7 +111,8 @@ def new_defects(vertices: np.ndarray, faces: np.ndarray, original_vertices: np.n
     if misoriented:
         defects.append(f"inconsistent orientation: {misoriented} edges traversed twice in one direction")
     if check_self_intersections:
-        changed = ~kept if embedded is None else ~kept & (verbatim_faces(v, f, *embedded)[0] < 0)
+        changed = ~kept if embedded is None else \
+            ~kept & (verbatim_faces(v, f, *embedded, ids=[id_t, ids[2]])[0] < 0)
         pairs = self_intersecting_face_pairs(v, f, among=changed)
         if len(pairs):
             defects.append(f"self-intersecting: {len(pairs)} face pairs (e.g. faces {pairs[0, 0]} and "

@@ -59,18 +59,24 @@ def dihedral_angles(vertices: np.ndarray, faces: np.ndarray) -> EdgeAngles:
     left out). A zero-area face has no normal and reads as flat against its neighbours.
     """
     v, f = _arrays(vertices, faces)
-    keys = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    owner = np.repeat(np.arange(len(f)), 3)
-    edges, inverse, counts = unique_rows(keys, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    order = stable_order(inverse, len(edges))
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    interior = np.flatnonzero(counts == 2)
-    fa, fb = owner[order[first[interior]]], owner[order[first[interior] + 1]]
+    he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
+    # one sort of the half-edges by (lo, hi), in index order within an edge: groups are the edges
+    # in lexicographic order, each edge's faces in face order
+    lowest = int(lo.min(initial=0))
+    width = int(hi.max(initial=0)) - lowest + 1
+    key = (lo - lowest) * width + (hi - lowest)
+    order = stable_order(key, width * width)
+    sorted_key = key[order]
+    first = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]]) if len(key) else np.zeros(0, np.int64)
+    counts = np.diff(np.r_[first, len(key)])
+    interior = first[counts == 2]
+    fa, fb = order[interior] // 3, order[interior + 1] // 3
+    edges = np.stack([lo[order[interior]], hi[order[interior]]], axis=1)
     n = _face_normals(v, f)
     cos = np.einsum("ij,ij->i", n[fa], n[fb])
     sin = row_norms(np.cross(n[fa], n[fb]))
-    return EdgeAngles(edges[interior], np.degrees(np.arctan2(sin, cos)))
+    return EdgeAngles(edges, np.degrees(np.arctan2(sin, cos)))
 
 
 # ----------------------------------------------------------------------------

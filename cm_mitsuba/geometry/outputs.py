@@ -83,21 +83,13 @@ def save_geometry_outputs(out: str | Path, boolean: BooleanResult, blend: BlendR
                           views: int | None = None) -> dict:
     """Write fused.{ply,obj,glb}, boolean.ply, band.npy, per-view images, loss_curve.png, geometry.json."""
     out = Path(out)
-    # matplotlib's first import and draw take ~1 s: drawn beside the meshes' writing and the report
-    curve_path = out / "loss_curve.png"
-    report, curve = concurrently(lambda: _written_outputs(out, boolean, blend, reference, original, views),
-                                 lambda: write_loss_curve(curve_path, blend.losses) if blend.losses else None)
-    if curve is not None:
-        report["files"].append(str(curve))
-    write_json(out / "geometry.json", report)
-    return report
-
-
-def _written_outputs(out: Path, boolean: BooleanResult, blend: BlendResult, reference, original, views) -> dict:
     # the files and the report read the same arrays and nothing of each other: side by side
     files, report = concurrently(lambda: _written_files(out, boolean, blend, views),
                                  lambda: geometry_report(boolean, blend, reference, original))
+    if blend.losses:
+        files.append(write_loss_curve(out / "loss_curve.png", blend.losses))
     report["files"] = [str(f) for f in files]
+    write_json(out / "geometry.json", report)
     return report
 
 
