@@ -167,7 +167,7 @@ def write_loss_curve(path: Path, losses: list[float], size: tuple[int, int] = (5
 def _log_ticks(lo: float, hi: float) -> list[float]:
     """Values 1, 2 and 5 x 10^k between 10^lo and 10^hi (every digit where that gives fewer than
     three, as on a curve that spans less than a decade; whole decades, every n-th, where it gives
-    more than eight)."""
+    more than eight; the middle value where none falls inside, as on a flat curve)."""
     decades = np.arange(np.floor(lo), np.ceil(hi) + 1)
     for digits in ((1, 2, 5), tuple(range(1, 10))):
         ticks = [m * 10.0 ** d for d in decades for m in digits if lo <= np.log10(m) + d <= hi]
@@ -176,7 +176,7 @@ def _log_ticks(lo: float, hi: float) -> list[float]:
     if len(ticks) > 8:
         inside = [d for d in decades if lo <= d <= hi]
         ticks = [10.0 ** d for d in inside[::int(np.ceil(len(inside) / 8))]]
-    return ticks
+    return ticks or [10.0 ** (0.5 * (lo + hi))]
 
 
 def _nice_step(n: int, ticks: int = 5) -> int:

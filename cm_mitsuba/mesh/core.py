@@ -103,7 +103,7 @@ def stable_order(keys: np.ndarray, span: int) -> np.ndarray:
     permutation, from a sort of the keys made distinct by their index (numpy's vectorised sort). The
     remesher sorts every round, the checks of a large mesh a dozen times."""
     n = len(keys)
-    if n < 2 or span * n >= 2 ** 62:
+    if n < 2 or int(span) * n >= 2 ** 62:
         return np.argsort(keys, kind="stable")
     # sorting the values is ~4x faster than arg-sorting them, and each value carries its index
     return np.sort(keys.astype(np.int64) * n + np.arange(n)) % n
@@ -413,10 +413,10 @@ def row_norms(vectors: np.ndarray, keepdims: bool = False) -> np.ndarray:
     """``np.linalg.norm(vectors, axis=-1)``, the same bits (numpy adds two or three squares in turn,
     as here), ~4x faster: numpy reduces rows of three slowly, and meshes ask for millions of them."""
     x = np.asarray(vectors)
-    if not np.issubdtype(x.dtype, np.inexact):
-        x = x.astype(np.float64)
-    if x.shape[-1] > 3:
+    if np.issubdtype(x.dtype, np.complexfloating) or not 1 <= x.shape[-1] <= 3:
         return np.linalg.norm(x, axis=-1, keepdims=keepdims)
+    if not np.issubdtype(x.dtype, np.floating):
+        x = x.astype(np.float64)
     total = x[..., 0] * x[..., 0]
     for k in range(1, x.shape[-1]):
         total = total + x[..., k] * x[..., k]

@@ -167,3 +167,4 @@ def test_loss_curve_is_drawn_on_a_log_scale_with_its_median(tmp_path):
     assert np.allclose(_log_ticks(-2.23, -1.69), [0.006, 0.007, 0.008, 0.009, 0.01, 0.02])   # under a decade
     assert np.allclose(_log_ticks(-3.1, -0.9), [0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1])
     assert len(_log_ticks(-12.5, 2.5)) <= 8
+    assert np.allclose(_log_ticks(np.log10(0.00345) - 0.02, np.log10(0.00345) + 0.02), [0.00345])   # a flat curve

@@ -124,6 +124,9 @@ def test_row_norms_are_numpys_bit_for_bit():
     x32 = rng.normal(size=(100, 3)).astype(np.float32)
     assert row_norms(x32).dtype == np.float32 and np.array_equal(row_norms(x32), np.linalg.norm(x32, axis=-1))
     assert np.array_equal(row_norms(np.array([[3, 4, 0]])), [5.0])
+    z = rng.normal(size=(20, 3)) + 1j * rng.normal(size=(20, 3))
+    assert np.array_equal(row_norms(z), np.linalg.norm(z, axis=-1))           # complex: numpy's own
+    assert np.array_equal(row_norms(np.zeros((4, 0))), np.zeros(4))
 
 
 def test_canonical_rotation_is_the_lexicographically_smallest_rotation():
