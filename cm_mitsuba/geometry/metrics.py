@@ -10,7 +10,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ..mesh.checks import mesh_validity
-from ..mesh.core import Surface, closest_points, corner_sums, row_norms, sample_surface, stable_order, unique_rows, unit_rows, within
+from ..mesh.core import Surface, closest_points, corner_sums, row_norms, sample_surface, unit_rows, within
+from ..mesh.remesh import interior_edges, unique_edges
 
 __all__ = ["EdgeAngles", "dihedral_angles", "sample_surface", "chamfer_distance",
            "boundary_step", "identical_vertex_mask", "seam_metrics"]
@@ -35,10 +36,6 @@ def _diagonal(v: np.ndarray) -> float:
     return float(np.linalg.norm(v.max(0) - v.min(0)))
 
 
-def _unique_edges(f: np.ndarray) -> np.ndarray:
-    return unique_rows(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1))
-
-
 # ----------------------------------------------------------------------------
 #  Sharpness
 # ----------------------------------------------------------------------------
@@ -59,20 +56,7 @@ def dihedral_angles(vertices: np.ndarray, faces: np.ndarray) -> EdgeAngles:
     left out). A zero-area face has no normal and reads as flat against its neighbours.
     """
     v, f = _arrays(vertices, faces)
-    he = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
-    # one sort of the half-edges by (lo, hi), in index order within an edge: groups are the edges
-    # in lexicographic order, each edge's faces in face order
-    lowest = int(lo.min(initial=0))
-    width = int(hi.max(initial=0)) - lowest + 1
-    key = (lo - lowest) * width + (hi - lowest)
-    order = stable_order(key, width * width)
-    sorted_key = key[order]
-    first = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]]) if len(key) else np.zeros(0, np.int64)
-    counts = np.diff(np.r_[first, len(key)])
-    interior = first[counts == 2]
-    fa, fb = order[interior] // 3, order[interior + 1] // 3
-    edges = np.stack([lo[order[interior]], hi[order[interior]]], axis=1)
+    edges, fa, fb = interior_edges(f)
     n = _face_normals(v, f)
     cos = np.einsum("ij,ij->i", n[fa], n[fb])
     sin = row_norms(np.cross(n[fa], n[fb]))
@@ -194,7 +178,7 @@ def boundary_step(vertices: np.ndarray, faces: np.ndarray, band_vertex_mask: np.
     band = np.asarray(band_vertex_mask, bool)
     if band.shape != (len(v),):
         raise ValueError(f"band_vertex_mask must have shape ({len(v)},), got {band.shape}")
-    edges = _unique_edges(f)
+    edges = unique_edges(f)
     inside = band[edges]
     cross = inside[:, 0] != inside[:, 1]
     u = np.where(inside[cross, 0], edges[cross, 0], edges[cross, 1])

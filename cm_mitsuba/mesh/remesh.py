@@ -106,6 +106,14 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
     return np.stack([e.lo, e.hi], 1)
 
 
+def interior_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges of exactly two faces: ``(edges (I,2) as in unique_edges, first face (I,), second face (I,))``,
+    each edge's faces in face order."""
+    e = _edges(np.asarray(faces, np.int64).reshape(-1, 3))
+    two = e.count == 2
+    return np.stack([e.lo[two], e.hi[two]], 1), e.he[two, 0] // 3, e.he[two, 1] // 3
+
+
 def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Lengths (E,) of the edges returned by :func:`unique_edges`, in the same order."""
     v = np.asarray(vertices, np.float64)
