@@ -980,9 +980,11 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     operation = Operation.of(operation, error=BooleanMergeError)
     # before measuring it: empty or NaN meshes get a clear error (defects are judged by the Boolean)
     v_o, f_o = checked_arrays(*original, "original", MeshDefectError)
-    # what the guard measures candidates against needs nothing from the Boolean: made beside it
-    with Beside(lambda: _Guard.references(reference, (v_o, f_o))) as references:
-        boolean = _checked_boolean((v_o, f_o), region, operation, config, check_region)
+    # M_o's tree serves the region's refinement and the guard; what the guard measures candidates
+    # against needs nothing from the Boolean: made beside it
+    surface_o = Surface(v_o, f_o)
+    with Beside(lambda: _Guard.references(reference, surface_o)) as references:
+        boolean = _checked_boolean(surface_o, region, operation, config, check_region)
     boolean_seconds = time.perf_counter() - start
     # The blend runs in a unit frame (centred, unit diagonal), so nothing in it depends on the
     # mesh's scale or position; results come back with the Boolean's exact coordinates.
@@ -1036,11 +1038,11 @@ def fuse_geometry(original: tuple[np.ndarray, np.ndarray], region, reference: tu
     return boolean, blend
 
 
-def _checked_boolean(original: tuple[np.ndarray, np.ndarray], region, operation: Operation,
+def _checked_boolean(surface_o: Surface, region, operation: Operation,
                      config: GeometryConfig | None, check_region: bool) -> BooleanResult:
-    """The Boolean of M_o and the region refined to M_o's resolution near M_o, or
-    :class:`~cm_mitsuba.errors.InvalidResult` when it is not a valid solid."""
-    v_o, f_o = original
+    """The Boolean of M_o (``surface_o``: its arrays and tree) and the region refined to M_o's
+    resolution near M_o, or :class:`~cm_mitsuba.errors.InvalidResult` when it is not a valid solid."""
+    v_o, f_o = surface_o.vertices, surface_o.faces
     # M_o's own self-intersections (1 s at 100k faces) are looked for beside all that follows
     with original_self_intersections(*weld(v_o, f_o)[:2]) as original_pairs:
         edge = float(np.median(edge_lengths(v_o, f_o)))
@@ -1054,7 +1056,6 @@ def _checked_boolean(original: tuple[np.ndarray, np.ndarray], region, operation:
         # right next to the band leave the remesher slivers that cross), not on the whole part
         diag = float(np.linalg.norm(v_o.max(0) - v_o.min(0)))
         reach = REFINE_MARGIN * ((config or GeometryConfig()).eps0 or EPS0_FRACTION * diag)
-        surface_o = Surface(v_o, f_o)
         near = lambda p: surface_o.distance(p) < reach  # noqa: E731
         refined = tuple(refine_mesh(*part, max_edge=edge, where=near) for part in parts)
         boolean = boolean_merge((v_o, f_o), refined if operation.two_parts else refined[0], operation,
@@ -1080,12 +1081,12 @@ class _Guard:
         self.seconds = 0.0
 
     @staticmethod
-    def references(reference, original) -> tuple:
+    def references(reference, surface_o: Surface) -> tuple:
         """The reference with its vertex normals, and the reference's and M_o's trees: made once for
         every candidate's :func:`seam_figures` (asked for at the first judgement, so a bad reference
         fails where it failed before)."""
         ref = (np.asarray(reference[0], np.float64), np.asarray(reference[1], np.int64))
-        return (*ref, vertex_normals(*ref)), (Surface(*ref), Surface(*original))
+        return (*ref, vertex_normals(*ref)), (Surface(*ref), surface_o)
 
     def judge(self, blends: list[BlendResult]) -> list[tuple[list[str], float | None, dict]]:
         """Per candidate (of one setting: one band radius), side by side: why it is refused, its
